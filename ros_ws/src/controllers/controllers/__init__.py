@@ -1,0 +1,1 @@
+"""mgncs controllers library (no rclpy imports here; ROS nodes live in the .nodes subpackage)."""
