@@ -30,10 +30,6 @@ def _col(a: np.ndarray, ndim: int) -> np.ndarray:
     return a.reshape((-1,) + (1,) * (ndim - 1))
 
 
-def _real(a):
-    return np.real(a)
-
-
 @dataclass
 class Operating:
     """A consistent operating point: states, algebraic variables and inputs."""
@@ -82,6 +78,11 @@ class PlantModel:
         self.gen_inc[self.gen_bus, np.arange(ng)] = 1.0
         self.theta0 = 0.0      # PCC angle at initialisation (frequency block reference)
         self.theta_ref = 0.0   # unwrapping reference for the PCC angle, moved by the integrator
+        self._param_cache: dict = {}
+        self._u_dummy = np.ones(self.nu)  # g does not depend on u
+        for name in GEN_STATES:
+            setattr(self, f"i_{name}", self.gen_state_index(name))
+        self.gen_bus_i = self.nb + self.gen_bus
         self.refresh_network()
 
     # --- naming ---------------------------------------------------------------------------------
@@ -141,98 +142,111 @@ class PlantModel:
         self.refresh_network()
 
     # --- equations ------------------------------------------------------------------------------
-    def _machine(self, x, y):
+    def _params(self, nd: int) -> dict:
+        """Per-generator parameters shaped for 1-D (n,) or batched (n, K) evaluation (cached)."""
+        cache = self._param_cache.get(nd)
+        if cache is None:
+            c = lambda a: _col(np.asarray(a, dtype=float), nd)  # noqa: E731
+            cache = {
+                "ra": c(self.ra), "xd1": c(self.xd1), "xq1": c(self.xq1),
+                "det": c(self.ra**2 + self.xd1 * self.xq1), "s": c(self.s_ratio),
+                "two_h": c(2 * self.H), "d": c(self.D), "xd_xd1": c(self.xd - self.xd1),
+                "xq_xq1": c(self.xq - self.xq1), "td01": c(self.td01), "tq01": c(self.tq01),
+                "kv": c(self.kv), "tr": c(self.tr), "ka": c(self.ka), "ta": c(self.ta),
+                "kf_tf": c(self.kf / self.tf), "tf": c(self.tf), "ke": c(self.ke), "ae": c(self.ae),
+                "be": c(self.be), "te": c(self.te), "vr_max": c(self.vr_max), "vr_min": c(self.vr_min),
+                "inv_r": c(1.0 / self.R), "p_max": c(self.p_max), "p_min": c(self.p_min), "ts": c(self.ts),
+                "tc": c(self.tc), "t3_tc": c(self.t3 / self.tc), "t4_t5": c(self.t4 / self.t5), "t5": c(self.t5),
+            }
+            self._param_cache[nd] = cache
+        return cache
+
+    def _machine(self, x, y, P):
         """Stator algebra: dq voltages and currents, electrical power, on machine base."""
-        nd = x.ndim
-        c = lambda a: _col(a, nd)  # noqa: E731
-        gi = lambda s: x[self.gen_state_index(s)]  # noqa: E731
-        delta, eq1, ed1 = gi("delta"), gi("eq1"), gi("ed1")
-        vr, vi = y[self.gen_bus], y[self.nb + self.gen_bus]
+        delta, eq1, ed1 = x[self.i_delta], x[self.i_eq1], x[self.i_ed1]
+        vr, vi = y[self.gen_bus], y[self.gen_bus_i]
         sd, cd = np.sin(delta), np.cos(delta)
         vd = vr * sd - vi * cd
         vq = vr * cd + vi * sd
-        ra, xd1, xq1 = c(self.ra), c(self.xd1), c(self.xq1)
-        det = ra * ra + xd1 * xq1
         a, b = ed1 - vd, eq1 - vq
-        i_d = (ra * a + xq1 * b) / det
-        i_q = (ra * b - xd1 * a) / det
-        pe = vd * i_d + vq * i_q
-        qe = vq * i_d - vd * i_q
-        return sd, cd, vd, vq, i_d, i_q, pe, qe, vr, vi
+        i_d = (P["ra"] * a + P["xq1"] * b) / P["det"]
+        i_q = (P["ra"] * b - P["xd1"] * a) / P["det"]
+        return sd, cd, vd, vq, i_d, i_q, vr, vi
 
     def pcc_angle(self, y):
         vr, vi = y[self.pcc], y[self.nb + self.pcc]
         cr, sr = np.cos(self.theta_ref), np.sin(self.theta_ref)
-        a = vr * cr + vi * sr
-        b = -vr * sr + vi * cr
-        return self.theta_ref + np.arctan(b / a)
+        return self.theta_ref + np.arctan((-vr * sr + vi * cr) / (vr * cr + vi * sr))
 
-    def f(self, x, y, u):
+    def fg(self, x, y, u):
+        """Both halves of the DAE, sharing the stator algebra: returns (f, g)."""
         nd = x.ndim
-        c = lambda a: _col(a, nd)  # noqa: E731
-        gi = lambda s: x[self.gen_state_index(s)]  # noqa: E731
-        omega, eq1, ed1 = gi("omega"), gi("eq1"), gi("ed1")
-        vm, vr_, rf, efd = gi("vm"), gi("vr"), gi("rf"), gi("efd")
-        tg1, tg2, tg3 = gi("tg1"), gi("tg2"), gi("tg3")
+        P = self._params(nd)
+        sd, cd, vd, vq, i_d, i_q, vr, vi = self._machine(x, y, P)
+        omega, eq1, ed1 = x[self.i_omega], x[self.i_eq1], x[self.i_ed1]
+        vm, vr_, rf, efd = x[self.i_vm], x[self.i_vr], x[self.i_rf], x[self.i_efd]
+        tg1, tg2, tg3 = x[self.i_tg1], x[self.i_tg2], x[self.i_tg3]
         w_ref, v_ref = u[: self.ng], u[self.ng:]
         if nd > 1 and w_ref.ndim == 1:
             w_ref, v_ref = w_ref[:, None], v_ref[:, None]
-        sd, cd, vd, vq, i_d, i_q, pe, qe, vr, vi = self._machine(x, y)
-        te = pe + c(self.ra) * (i_d * i_d + i_q * i_q)
+        pe = vd * i_d + vq * i_q
+        qe = vq * i_d - vd * i_q
+        te = pe + P["ra"] * (i_d * i_d + i_q * i_q)
         dx = np.empty(x.shape, dtype=np.result_type(x, y, u))
-        k = lambda s: self.gen_state_index(s)  # noqa: E731
         # Swing and two-axis flux dynamics.
-        dx[k("delta")] = self.omega_b * (omega - 1.0)
-        tg_gain = c(self.t3 / self.tc)
-        pm = tg3 + c(self.t4 / self.t5) * (tg2 + tg_gain * tg1)
-        dx[k("omega")] = (pm - te - c(self.D) * (omega - 1.0)) / (2.0 * c(self.H))
-        dx[k("eq1")] = (efd - eq1 - c(self.xd - self.xd1) * i_d) / c(self.td01)
-        dx[k("ed1")] = (-ed1 + c(self.xq - self.xq1) * i_q) / c(self.tq01)
+        dw = omega - 1.0
+        dx[self.i_delta] = self.omega_b * dw
+        lead = tg2 + P["t3_tc"] * tg1
+        pm = tg3 + P["t4_t5"] * lead
+        dx[self.i_omega] = (pm - te - P["d"] * dw) / P["two_h"]
+        dx[self.i_eq1] = (efd - eq1 - P["xd_xd1"] * i_d) / P["td01"]
+        dx[self.i_ed1] = (P["xq_xq1"] * i_q - ed1) / P["tq01"]
         # AVR / exciter (DC1A type) with reactive droop compensation in the measurement.
-        vt = np.sqrt(vr * vr + vi * vi)
-        dx[k("vm")] = (vt + c(self.kv) * qe - vm) / c(self.tr)
-        kf_tf = c(self.kf / self.tf)
-        d_vr = (c(self.ka) * (v_ref - vm - (kf_tf * efd - rf)) - vr_) / c(self.ta)
+        dx[self.i_vm] = (np.sqrt(vr * vr + vi * vi) + P["kv"] * qe - vm) / P["tr"]
+        fb = P["kf_tf"] * efd
+        d_vr = (P["ka"] * (v_ref - vm - (fb - rf)) - vr_) / P["ta"]
         # Non-windup limiter: the regulator state stops at its limits.
-        rv = _real(vr_)
-        d_vr = np.where(((rv >= c(self.vr_max)) & (_real(d_vr) > 0)) | ((rv <= c(self.vr_min)) & (_real(d_vr) < 0)),
-                        0.0 * d_vr, d_vr)
-        dx[k("vr")] = d_vr
-        dx[k("rf")] = (kf_tf * efd - rf) / c(self.tf)
-        se = c(self.ae) * np.exp(c(self.be) * efd)
-        dx[k("efd")] = (vr_ - (c(self.ke) + se) * efd) / c(self.te)
-        # Turbine governor (PSAT type I): droop, output limits, servo, transient gain, reheat/lag.
-        p_in = (w_ref - omega) / c(self.R)
-        p_in = np.where(_real(p_in) > c(self.p_max), 0.0 * p_in + c(self.p_max), p_in)
-        p_in = np.where(_real(p_in) < c(self.p_min), 0.0 * p_in + c(self.p_min), p_in)
-        dx[k("tg1")] = (p_in - tg1) / c(self.ts)
-        dx[k("tg2")] = ((1.0 - tg_gain) * tg1 - tg2) / c(self.tc)
-        dx[k("tg3")] = ((1.0 - c(self.t4 / self.t5)) * (tg2 + tg_gain * tg1) - tg3) / c(self.t5)
+        rv, rd = np.real(vr_), np.real(d_vr)
+        held = ((rv >= P["vr_max"]) & (rd > 0)) | ((rv <= P["vr_min"]) & (rd < 0))
+        dx[self.i_vr] = np.where(held, 0.0, d_vr)
+        dx[self.i_rf] = (fb - rf) / P["tf"]
+        dx[self.i_efd] = (vr_ - (P["ke"] + P["ae"] * np.exp(P["be"] * efd)) * efd) / P["te"]
+        # Turbine governor (PSAT type I): droop, output limits, servo, transient gain, lag.
+        p_in = (w_ref - omega) * P["inv_r"]
+        rp = np.real(p_in)
+        p_in = np.where(rp > P["p_max"], P["p_max"] + 0.0 * p_in, np.where(rp < P["p_min"], P["p_min"] + 0.0 * p_in, p_in))
+        dx[self.i_tg1] = (p_in - tg1) / P["ts"]
+        dx[self.i_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
+        dx[self.i_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]
         # PCC frequency measurement: washout of the bus angle, then a lag (PSAT/ANDES BusFreq).
         w = (self.pcc_angle(y) - self.theta0) / (self.omega_b * self.fm_tf) + x[self.idx_xf]
         dx[self.idx_xf] = -w / self.fm_tf
         dx[self.idx_wf] = (1.0 + w - x[self.idx_wf]) / self.fm_tw
-        return dx
-
-    def g(self, x, y):
-        """Current balance at every bus: generator injection - load current - Y V = 0."""
-        nd = x.ndim
-        nb = self.nb
-        sd, cd, vd, vq, i_d, i_q, pe, qe, _, _ = self._machine(x, y)
-        s = _col(self.s_ratio, nd)
+        # Network: current balance at every bus (generator injection - load current - Y V = 0).
+        s = P["s"]
         ig_r = (i_d * sd + i_q * cd) * s
         ig_i = (i_q * sd - i_d * cd) * s
-        vr, vi = y[:nb], y[nb:]
-        lr, li = self.loads.currents(vr, vi, self.load_on)
-        inj_r = self.gen_inc @ ig_r - self.loads.incidence @ lr
-        inj_i = self.gen_inc @ ig_i - self.loads.incidence @ li
-        return np.concatenate([inj_r - (self.G @ vr - self.B @ vi), inj_i - (self.B @ vr + self.G @ vi)])
+        nb = self.nb
+        vr_b, vi_b = y[:nb], y[nb:]
+        lr, li = self.loads.currents(vr_b, vi_b, self.load_on)
+        g = np.empty(y.shape, dtype=dx.dtype)
+        g[:nb] = self.gen_inc @ ig_r - self.loads.incidence @ lr - (self.G @ vr_b - self.B @ vi_b)
+        g[nb:] = self.gen_inc @ ig_i - self.loads.incidence @ li - (self.B @ vr_b + self.G @ vi_b)
+        return dx, g
+
+    def f(self, x, y, u):
+        return self.fg(x, y, u)[0]
+
+    def g(self, x, y):
+        return self.fg(x, y, self._u_dummy)[1]
 
     def outputs(self, x, y):
         """Measured outputs: f_pcc, v_pcc (p.u.), then P_i and Q_i of each generator (system base)."""
-        nd = x.ndim
-        *_, pe, qe, _, _ = self._machine(x, y)
-        s = _col(self.s_ratio, nd)
+        P = self._params(x.ndim)
+        _, _, vd, vq, i_d, i_q, _, _ = self._machine(x, y, P)
+        pe = vd * i_d + vq * i_q
+        qe = vq * i_d - vd * i_q
+        s = P["s"]
         vpcc = np.sqrt(y[self.pcc] ** 2 + y[self.nb + self.pcc] ** 2)
         return np.concatenate([x[self.idx_wf][None], vpcc[None], pe * s, qe * s])
 

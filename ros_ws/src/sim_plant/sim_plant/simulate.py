@@ -1,0 +1,219 @@
+"""Nonlinear time-domain simulation of the plant DAE with held inputs and discrete events.
+
+Implicit trapezoidal rule on the full DAE (as PSAT and ANDES do): A-stable, so fast exciter
+time constants do not force small steps. Newton iterations reuse an LU factorisation of the
+complex-step Jacobian and refresh it only when convergence slows or after events; a step that
+still fails is halved down to ``dt_min_s`` and then reported as divergence, naming the time and
+the variable, instead of returning NaN.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import lu_factor, lu_solve
+
+from .errors import SimulationDiverged
+from .jacobian import complex_step_jacobian
+from .model import Operating, PlantModel
+
+# Physical plausibility bounds: beyond them the run is declared diverged.
+OMEGA_DEV_MAX_PU = 0.3
+V_MAX_PU = 3.0
+
+
+@dataclass
+class PlantState:
+    t_s: float
+    x: np.ndarray
+    y: np.ndarray
+    theta_ref: float
+
+    def copy(self) -> PlantState:
+        return PlantState(self.t_s, self.x.copy(), self.y.copy(), self.theta_ref)
+
+
+@dataclass
+class SolverStats:
+    steps: int = 0
+    newton_iterations: int = 0
+    jacobians: int = 0
+    step_halvings: int = 0
+    events: int = 0
+
+
+@dataclass
+class Trace:
+    """Samples recorded at every internal step: time, outputs (model.output_names) and states."""
+
+    t_s: list[float] = field(default_factory=list)
+    outputs: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    inputs: list[np.ndarray] = field(default_factory=list)
+
+
+class Simulator:
+    """Advance a :class:`PlantModel` over intervals with inputs held constant."""
+
+    def __init__(self, model: PlantModel, dt_s: float = 0.02, dt_min_s: float = 1e-4, tol: float = 1e-9,
+                 op: Operating | None = None):
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+        self.model = model
+        self.dt_s, self.dt_min_s, self.tol = dt_s, dt_min_s, tol
+        op = model.initialise() if op is None else op
+        self.u0 = op.u.copy()
+        self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref)
+        self.stats = SolverStats()
+        self._lu = None
+        self._lu_dt = None
+        self._prev = None  # last accepted (z, step) for the predictor
+        self._f0 = None    # (u, f) at the last accepted point
+        self.solve_network()
+
+    # --- public API -----------------------------------------------------------------------------
+    def apply_event(self, name: str) -> None:
+        """Apply a named case event at the current time; states are continuous, the network jumps."""
+        self.model.apply_event(name)
+        self.stats.events += 1
+        self._lu = None
+        self._prev = None
+        self._f0 = None
+        self.solve_network()
+
+    def advance(self, u: np.ndarray, t_end_s: float, trace: Trace | None = None,
+                on_step: Callable[[PlantState], None] | None = None) -> PlantState:
+        """Integrate from the current time to ``t_end_s`` with inputs ``u`` held; returns the state."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.model.nu,):
+            raise ValueError(f"u has shape {u.shape}, expected ({self.model.nu},) = {self.model.input_names}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"u contains non-finite values: {u}")
+        span = t_end_s - self.state.t_s
+        if span < -1e-12:
+            raise ValueError(f"t_end_s = {t_end_s} is before the current time {self.state.t_s}")
+        if span <= 1e-12:
+            return self.state
+        n = max(1, int(np.ceil(span / self.dt_s - 1e-9)))
+        for i in range(n):
+            # Land exactly on t_end_s: the last step ends there by construction.
+            t_next = t_end_s if i == n - 1 else self.state.t_s + span / n
+            self._step_to(t_next, u)
+            if trace is not None:
+                trace.t_s.append(self.state.t_s)
+                trace.outputs.append(self.model.outputs(self.state.x, self.state.y))
+                trace.states.append(self.state.x.copy())
+                trace.inputs.append(u.copy())
+            if on_step is not None:
+                on_step(self.state)
+        return self.state
+
+    def outputs(self) -> np.ndarray:
+        return self.model.outputs(self.state.x, self.state.y)
+
+    # --- internals ------------------------------------------------------------------------------
+    def solve_network(self) -> None:
+        """Solve g(x, y) = 0 for y at the current x (after events or at start)."""
+        m, s = self.model, self.state
+        m.theta_ref = s.theta_ref
+        y = s.y.copy()
+        for _ in range(30):
+            r = m.g(s.x, y)
+            if np.max(np.abs(r)) < 1e-10:
+                break
+            gy = complex_step_jacobian(lambda yy: m.g(s.x if yy.ndim == 1 else
+                                                      np.repeat(s.x[:, None], yy.shape[1], 1), yy), y)
+            y = y - np.linalg.solve(gy, r)
+            if not np.all(np.isfinite(y)):
+                break
+        else:
+            r = m.g(s.x, y)
+        if not np.max(np.abs(r)) < 1e-8:
+            self._diverged(s.t_s, y, np.abs(r), "failed to solve the network")
+        s.y = y
+
+    def _step_to(self, t_next: float, u: np.ndarray) -> None:
+        h = t_next - self.state.t_s
+        done = 0.0
+        while done < h - 1e-15:
+            sub = h - done
+            while not self._try_step(sub, u):
+                sub *= 0.5
+                self.stats.step_halvings += 1
+                if sub < self.dt_min_s:
+                    s = self.state
+                    self._diverged(s.t_s, s.x, np.abs(self.model.f(s.x, s.y, u)),
+                                   f"Newton iterations did not converge even with step {sub:.2e} s")
+            done += sub
+        self.state.t_s = t_next
+
+    def _try_step(self, h: float, u: np.ndarray) -> bool:
+        m, s = self.model, self.state
+        nx = m.nx
+        m.theta_ref = s.theta_ref
+        if self._f0 is not None and np.array_equal(self._f0[0], u):
+            f0 = self._f0[1]
+        else:
+            f0 = m.f(s.x, s.y, u)
+
+        def res(z):
+            f, g = m.fg(z[:nx], z[nx:], u)
+            x0, f0b = (s.x, f0) if z.ndim == 1 else (s.x[:, None], f0[:, None])
+            return np.concatenate([z[:nx] - x0 - 0.5 * h * (f + f0b), g]), f
+
+        z = np.concatenate([s.x, s.y])
+        if self._prev is not None:
+            # Linear extrapolation of the last step: the bus voltages rotate with the rotor
+            # angles, which a zero-order guess for y would miss.
+            z_prev, h_prev = self._prev
+            z = z + (z - z_prev) * (h / h_prev)
+        else:
+            z[:nx] += h * f0
+        for attempt in range(2):
+            if attempt == 1 or self._lu is None or abs(self._lu_dt - h) > 1e-12 * h:
+                self._lu = lu_factor(complex_step_jacobian(lambda zz: res(zz)[0], z))
+                self._lu_dt = h
+                self.stats.jacobians += 1
+            zz = z.copy()
+            for it in range(10):
+                r, f = res(zz)
+                if np.max(np.abs(r)) < self.tol:
+                    if it > 3:
+                        self._lu = None  # slow convergence: the Jacobian is stale (angles rotate)
+                    self._prev = (np.concatenate([s.x, s.y]), h)
+                    self._f0 = (u.copy(), f)
+                    self._accept(zz, h)
+                    return True
+                zz -= lu_solve(self._lu, r)
+                self.stats.newton_iterations += 1
+                if not np.all(np.isfinite(zz)):
+                    break
+        return False
+
+    def _accept(self, z: np.ndarray, h: float) -> None:
+        m, s = self.model, self.state
+        x, y = z[: m.nx], z[m.nx:]
+        s.x, s.y = x, y
+        s.theta_ref = float(np.real(m.pcc_angle(y)))
+        m.theta_ref = s.theta_ref
+        self.stats.steps += 1
+        omega = x[m.i_omega]
+        bad = np.flatnonzero(np.abs(omega - 1.0) > OMEGA_DEV_MAX_PU)
+        if bad.size:
+            self._diverged(s.t_s + h, x, np.abs(x), "left the plausible range", index=m.i_omega[bad[0]])
+        vm = np.hypot(y[: m.nb], y[m.nb:])
+        bad = np.flatnonzero(vm > V_MAX_PU)
+        if bad.size:
+            raise SimulationDiverged(s.t_s + h, f"|V_{m.case.buses[bad[0]].name}|", float(vm[bad[0]]),
+                                     "left the plausible range")
+
+    def _diverged(self, t: float, values: np.ndarray, score: np.ndarray, reason: str,
+                  index: int | None = None) -> None:
+        m = self.model
+        names = m.state_names if values.size == m.nx else m.algebraic_names
+        if index is None:
+            bad = np.flatnonzero(~np.isfinite(values))
+            index = int(bad[0]) if bad.size else int(np.argmax(score))
+        raise SimulationDiverged(t, names[index], float(values[index]), reason)
