@@ -1,0 +1,223 @@
+"""Fixtures for tests that run real ROS 2 processes over Fast DDS.
+
+Every test that uses ``ros_env`` gets its own ``ROS_DOMAIN_ID`` (1..101), unique across the test
+run and across concurrent runs on this host: each id is held through an exclusive ``flock`` on a
+file in ``<tempdir>/mgncs-ros-domains/`` for the duration of the test (the kernel drops the lock
+when the holder dies, so nothing goes stale). ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keeps
+discovery on the loopback interface; note that LOCALHOST alone does NOT isolate two graphs that use
+the same domain id on one host, which is why the ids are locked.
+
+Nothing here skips: if rclpy does not import, the test FAILS (scripts/setup.sh installs it).
+
+Usage::
+
+    def test_x(ros_env, ros_procs):
+        p = ros_procs.start("talker", [ros_env.python, "-c", "..."])
+        ...  # ros_env.env is the environment the child processes get
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import importlib
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DOMAIN_MIN, DOMAIN_MAX = 1, 101  # ids whose Fast DDS ports are safe on Linux; 0 is left to users
+LOCK_DIR = Path(tempfile.gettempdir()) / "mgncs-ros-domains"
+
+_counter = itertools.count()
+_held: dict[int, int] = {}  # domain id -> fd holding its lock (this process)
+
+
+def _domain_base() -> int:
+    """Start of this run's search: MGNCS_ROS_DOMAIN_BASE (set per run by scripts/test.sh) or pid."""
+    raw = os.environ.get("MGNCS_ROS_DOMAIN_BASE", "")
+    try:
+        return int(raw)
+    except ValueError:
+        return os.getpid()
+
+
+def acquire_domain_id() -> int:
+    """Lock and return a free ROS domain id; release it with ``release_domain_id``."""
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    try:
+        LOCK_DIR.chmod(0o1777)  # shared by every user's runs on this host
+    except PermissionError:
+        pass
+    n = DOMAIN_MAX - DOMAIN_MIN + 1
+    start = _domain_base() + next(_counter)
+    for i in range(n):
+        domain = DOMAIN_MIN + (start + i) % n
+        if domain in _held:
+            continue
+        fd = os.open(LOCK_DIR / f"{domain}.lock", os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                continue
+            raise
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        _held[domain] = fd
+        return domain
+    raise RuntimeError(f"all ROS domain ids {DOMAIN_MIN}..{DOMAIN_MAX} are locked in {LOCK_DIR}")
+
+
+def release_domain_id(domain: int) -> None:
+    fd = _held.pop(domain, None)
+    if fd is not None:
+        os.close(fd)  # closing drops the flock
+
+
+def venv_python() -> str:
+    """The venv interpreter (the ROS wheels only work from it)."""
+    candidate = REPO_ROOT / ".venv" / "bin" / "python"
+    return str(candidate) if candidate.exists() else sys.executable
+
+
+@dataclass
+class RosEnv:
+    domain_id: int
+    env: dict[str, str]  # full environment for child processes
+    log_dir: Path
+    python: str = field(default_factory=venv_python)
+
+
+def _require_rclpy() -> None:
+    try:
+        importlib.import_module("rclpy")
+    except Exception as exc:  # any import failure is a set-up failure
+        pytest.fail(
+            f"rclpy does not import ({type(exc).__name__}: {exc}); run scripts/setup.sh "
+            "and run the tests with the venv python",
+            pytrace=False,
+        )
+
+
+def pytest_collection_modifyitems(config, items):
+    """Everything under tests/ros/ carries the `ros` marker."""
+    here = Path(__file__).parent
+    for item in items:
+        if here in Path(str(item.fspath)).parents:
+            item.add_marker(pytest.mark.ros)
+
+
+@dataclass(frozen=True)
+class DomainAllocator:
+    acquire: object = acquire_domain_id
+    release: object = release_domain_id
+    min_id: int = DOMAIN_MIN
+    max_id: int = DOMAIN_MAX
+
+
+@pytest.fixture
+def ros_domain_allocator() -> DomainAllocator:
+    """The host-wide domain-id allocator, for tests that need several domains."""
+    return DomainAllocator()
+
+
+@pytest.fixture
+def ros_env(tmp_path, monkeypatch) -> RosEnv:
+    """Isolated ROS 2 environment for this test (domain id, localhost discovery, logs in tmp)."""
+    _require_rclpy()
+    domain = acquire_domain_id()
+    try:
+        log_dir = tmp_path / "ros_log"
+        ros_home = tmp_path / "ros_home"
+        log_dir.mkdir()
+        ros_home.mkdir()
+        monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+        monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        monkeypatch.setenv("ROS_LOG_DIR", str(log_dir))
+        monkeypatch.setenv("ROS_HOME", str(ros_home))
+        monkeypatch.setenv("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+        if not os.environ.get("AMENT_PREFIX_PATH"):
+            monkeypatch.setenv("AMENT_PREFIX_PATH", str(Path(venv_python()).parents[1]))
+        for var in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "ROS_DISCOVERY_SERVER"):
+            monkeypatch.delenv(var, raising=False)
+        monkeypatch.setenv("PYTHONUNBUFFERED", "1")
+        yield RosEnv(domain_id=domain, env=dict(os.environ), log_dir=log_dir)
+    finally:
+        release_domain_id(domain)
+
+
+class RosProcesses:
+    """Starts child processes in the test's ROS environment and always cleans them up."""
+
+    def __init__(self, ros_env: RosEnv, out_dir: Path):
+        self._env = ros_env
+        self._out_dir = out_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str], **kwargs) -> subprocess.Popen:
+        if name in self.procs:
+            raise ValueError(f"process name {name!r} already used")
+        out = open(self._out_dir / f"{name}.out", "w+b")  # closed in stop()
+        err = open(self._out_dir / f"{name}.err", "w+b")
+        proc = subprocess.Popen(
+            argv,
+            env=kwargs.pop("env", self._env.env),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=err,
+            start_new_session=True,  # own process group: the whole tree can be signalled
+            **kwargs,
+        )
+        proc._mgncs_files = (out, err)  # type: ignore[attr-defined]
+        self.procs[name] = proc
+        return proc
+
+    def output(self, name: str) -> tuple[str, str]:
+        """(stdout, stderr) written so far by the named process."""
+        return tuple(  # type: ignore[return-value]
+            (self._out_dir / f"{name}.{s}").read_text(errors="replace") for s in ("out", "err")
+        )
+
+    def stop(self, name: str, timeout: float = 5.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL the process group; returns the exit code."""
+        proc = self.procs[name]
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
+            if proc.poll() is not None:
+                break
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.wait(timeout=wait)
+            except subprocess.TimeoutExpired:
+                continue
+        rc = proc.wait(timeout=5.0)
+        for f in getattr(proc, "_mgncs_files", ()):
+            f.close()
+        return rc
+
+    def stop_all(self) -> None:
+        for name in list(self.procs):
+            self.stop(name)
+
+
+@pytest.fixture
+def ros_procs(ros_env, tmp_path):
+    """Process manager bound to ``ros_env``; every process it started is stopped at teardown."""
+    out_dir = tmp_path / "procs"
+    out_dir.mkdir()
+    manager = RosProcesses(ros_env, out_dir)
+    try:
+        yield manager
+    finally:
+        manager.stop_all()
