@@ -108,6 +108,22 @@ def _require_rclpy() -> None:
         )
 
 
+def pytest_configure(config):
+    """Lock a domain for the whole pytest process and export it as ROS_DOMAIN_ID, so tests that
+    do not use ``ros_env`` (and anything they start) stay off domain 0 and off other runs'
+    domains. ``ros_env`` gives each test a further domain of its own."""
+    domain = acquire_domain_id()
+    config._mgncs_session_domain = domain
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def pytest_unconfigure(config):
+    domain = getattr(config, "_mgncs_session_domain", None)
+    if domain is not None:
+        release_domain_id(domain)
+
+
 def pytest_collection_modifyitems(config, items):
     """Everything under tests/ros/ carries the `ros` marker."""
     here = Path(__file__).parent
