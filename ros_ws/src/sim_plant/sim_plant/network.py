@@ -35,31 +35,32 @@ class Topology:
         return Topology(dict(self.loads_on), dict(self.lines_closed), dict(self.faults))
 
 
+def branches(case: Case, topo: Topology) -> list[tuple[str, int, int, complex, float]]:
+    """Closed lines and transformers as (name, from index, to index, series admittance, half shunt B), p.u."""
+    idx = case.bus_index()
+    zb = bus_z_base_ohm(case)
+    out = []
+    for ln in case.lines:
+        if topo.lines_closed[ln.name]:
+            i, j = idx[ln.from_bus], idx[ln.to_bus]
+            out.append((ln.name, i, j, zb[i] / complex(ln.r_ohm, ln.x_ohm), ln.b_us * 1e-6 * zb[i] / 2.0))
+    for tr in case.transformers:
+        z_pu = complex(tr.r_pct, tr.x_pct) / 100.0 * case.s_base_kva / tr.s_kva
+        out.append((tr.name, idx[tr.from_bus], idx[tr.to_bus], 1.0 / z_pu, 0.0))
+    return out
+
+
 def admittance_matrix(case: Case, topo: Topology) -> np.ndarray:
     """Complex bus admittance matrix (p.u.) with lines, transformers, capacitors and faults."""
     idx = case.bus_index()
     zb = bus_z_base_ohm(case)
     n = len(case.buses)
     Y = np.zeros((n, n), dtype=complex)
-
-    def branch(i: int, j: int, z_pu: complex, b_half_pu: float = 0.0) -> None:
-        y = 1.0 / z_pu
-        Y[i, i] += y + 1j * b_half_pu
-        Y[j, j] += y + 1j * b_half_pu
+    for _, i, j, y, b_half in branches(case, topo):
+        Y[i, i] += y + 1j * b_half
+        Y[j, j] += y + 1j * b_half
         Y[i, j] -= y
         Y[j, i] -= y
-
-    for ln in case.lines:
-        if not topo.lines_closed[ln.name]:
-            continue
-        i, j = idx[ln.from_bus], idx[ln.to_bus]
-        z_pu = complex(ln.r_ohm, ln.x_ohm) / zb[i]
-        b_pu = ln.b_us * 1e-6 * zb[i]
-        branch(i, j, z_pu, b_pu / 2.0)
-    for tr in case.transformers:
-        i, j = idx[tr.from_bus], idx[tr.to_bus]
-        z_pu = complex(tr.r_pct, tr.x_pct) / 100.0 * case.s_base_kva / tr.s_kva
-        branch(i, j, z_pu)
     for cap in case.capacitors:
         Y[idx[cap.bus], idx[cap.bus]] += 1j * cap.q_kvar / case.s_base_kva
     for bus, z_ohm in topo.faults.items():

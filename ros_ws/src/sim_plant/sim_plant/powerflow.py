@@ -15,7 +15,7 @@ import numpy as np
 from .case import Case
 from .errors import CaseError
 from .jacobian import complex_step_jacobian
-from .network import LoadSet, Topology, admittance_matrix
+from .network import LoadSet, Topology, admittance_matrix, branches
 
 
 @dataclass
@@ -44,38 +44,26 @@ class PowerFlowResult:
 
     def branch_flows(self) -> list[dict]:
         """Sending- and receiving-end flows of every closed line and transformer (p.u.)."""
-        case, idx = self.case, self.case.bus_index()
         out = []
-        single = Topology({n: False for n in self.topology.loads_on}, {n: False for n in self.topology.lines_closed})
-        for ln in case.lines:
-            if not self.topology.lines_closed[ln.name]:
-                continue
-            t = single.copy()
-            t.lines_closed[ln.name] = True
-            out.append(self._flow(ln.name, idx[ln.from_bus], idx[ln.to_bus], admittance_matrix(case, t), case))
-        for tr in case.transformers:
-            sub = Case(**{**case.__dict__, "transformers": (tr,), "capacitors": ()})
-            out.append(self._flow(tr.name, idx[tr.from_bus], idx[tr.to_bus], admittance_matrix(sub, single), case))
+        v = self.v
+        for name, i, j, y, b_half in branches(self.case, self.topology):
+            s_from = v[i] * np.conj((v[i] - v[j]) * y + 1j * b_half * v[i])
+            s_to = v[j] * np.conj((v[j] - v[i]) * y + 1j * b_half * v[j])
+            out.append({"name": name, "from": self.case.buses[i].name, "to": self.case.buses[j].name,
+                        "s_from": s_from, "s_to": s_to})
         return out
 
-    def _flow(self, name: str, i: int, j: int, Yb: np.ndarray, case: Case) -> dict:
-        # Capacitor shunts are excluded from the branch-only matrix by construction below.
-        Yb = Yb.copy()
-        for cap in case.capacitors:
-            k = case.bus_index()[cap.bus]
-            Yb[k, k] -= 1j * cap.q_kvar / case.s_base_kva
-        i_from = Yb[i, :] @ self.v
-        i_to = Yb[j, :] @ self.v
-        s_from = self.v[i] * np.conj(i_from)
-        s_to = self.v[j] * np.conj(i_to)
-        return {"name": name, "from": case.buses[i].name, "to": case.buses[j].name,
-                "p_from_pu": s_from.real, "q_from_pu": s_from.imag,
-                "p_to_pu": s_to.real, "q_to_pu": s_to.imag, "p_loss_pu": (s_from + s_to).real}
+    @property
+    def capacitor_q_pu(self) -> float:
+        idx = self.case.bus_index()
+        return float(sum(c.q_kvar / self.case.s_base_kva * self.vm[idx[c.bus]] ** 2 for c in self.case.capacitors))
 
     @property
     def losses_pu(self) -> complex:
+        """Series and shunt-line losses (capacitor banks counted as sources, not as negative losses)."""
         p_load, q_load = self.load_powers_pu()
-        return complex(self.p_gen_pu.sum() - p_load.sum(), self.q_gen_pu.sum() - q_load.sum())
+        return complex(self.p_gen_pu.sum() - p_load.sum(),
+                       self.q_gen_pu.sum() + self.capacitor_q_pu - q_load.sum())
 
     def to_dict(self) -> dict:
         case = self.case
@@ -83,7 +71,7 @@ class PowerFlowResult:
         p_load, q_load = self.load_powers_pu()
         return {
             "case": case.name,
-            "loads_on": [n for n, on in self.topology.loads_on.items() if on],
+            "switchable_loads_on": [ld.name for ld in case.loads if ld.switchable and self.topology.loads_on[ld.name]],
             "converged": True,
             "iterations": self.iterations,
             "max_mismatch_pu": self.mismatch_pu,
@@ -99,10 +87,14 @@ class PowerFlowResult:
             "total_generation_kvar": float(self.q_gen_pu.sum() * kw),
             "total_load_kw": float(p_load.sum() * kw),
             "total_load_kvar": float(q_load.sum() * kw),
+            "capacitors_kvar": self.capacitor_q_pu * kw,
             "losses_kw": float(self.losses_pu.real * kw),
             "losses_kvar": float(self.losses_pu.imag * kw),
-            "branches": [{**f, **{k: float(v) * kw for k, v in f.items() if k.endswith("_pu")}}
-                         for f in self.branch_flows()],
+            "branches": [{"name": b["name"], "from": b["from"], "to": b["to"],
+                          "p_from_kw": float(b["s_from"].real * kw), "q_from_kvar": float(b["s_from"].imag * kw),
+                          "p_to_kw": float(b["s_to"].real * kw), "q_to_kvar": float(b["s_to"].imag * kw),
+                          "p_loss_kw": float((b["s_from"] + b["s_to"]).real * kw)}
+                         for b in self.branch_flows()],
         }
 
 

@@ -1,0 +1,141 @@
+"""Plant-model subcommands: case show, powerflow, linearize."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _case_arg(p) -> None:
+    p.add_argument("--case", default="ieee13_microgrid", help="built-in case name or case file (default: %(default)s)")
+
+
+def _loads_arg(p) -> None:
+    p.add_argument("--loads", default=None,
+                   help="comma-separated switchable loads to serve, e.g. '671,675' ('none' for none; "
+                        "default: each load's initial state)")
+
+
+def parse_loads(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    if text.strip().lower() in ("", "none"):
+        return []
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("case", help="inspect a case")
+    csub = p.add_subparsers(dest="case_command", metavar="ACTION")
+    csub.required = True
+    show = csub.add_parser("show", help="summarise a case (buses, lines, loads, generators, events)")
+    _case_arg(show)
+    show.add_argument("--json", action="store_true", help="print JSON")
+    show.set_defaults(func=cmd_case_show)
+    lst = csub.add_parser("list", help="list the built-in cases")
+    lst.set_defaults(func=lambda a: print("\n".join(__import__("sim_plant.case").case.builtin_cases())) or 0)
+
+    p = sub.add_parser("powerflow", help="solve the islanded power flow (PCC at 1 p.u., sharing by rating)")
+    _case_arg(p)
+    _loads_arg(p)
+    p.add_argument("--json", action="store_true", help="print JSON (bus voltages in p.u., P/Q in kW/kvar)")
+    p.set_defaults(func=cmd_powerflow)
+
+    p = sub.add_parser("linearize", help="linearise the plant: writes model.npz/.mat/.json and modes.csv")
+    _case_arg(p)
+    _loads_arg(p)
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_linearize)
+
+
+def cmd_case_show(args) -> int:
+    from sim_plant.case import load_case
+
+    case = load_case(args.case)
+    summary = {
+        "name": case.name, "source": case.source, "description": case.description,
+        "base": {"s_kva": case.s_base_kva, "f_hz": case.f_hz}, "pcc_bus": case.pcc_bus,
+        "buses": [b.name for b in case.buses],
+        "lines": [{"name": ln.name, "r_ohm": ln.r_ohm, "x_ohm": ln.x_ohm, "code": ln.code} for ln in case.lines],
+        "transformers": [t.name for t in case.transformers],
+        "loads": [{"name": ld.name, "bus": ld.bus, "p_kw": ld.p_kw, "q_kvar": ld.q_kvar, "model": ld.model,
+                   "switchable": ld.switchable, "initially_on": ld.initially_on} for ld in case.loads],
+        "generators": [{"name": g.name, "label": g.label, "bus": g.bus, "s_kva": g.s_kva} for g in case.generators],
+        "events": {k: {"kind": e.kind, "target": e.target} for k, e in case.events.items()},
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"case {case.name} ({case.source})\n  {case.description}")
+    print(f"  base {case.s_base_kva:g} kVA, {case.f_hz:g} Hz; PCC bus {case.pcc_bus}; {len(case.buses)} buses, "
+          f"{len(case.lines)} lines, {len(case.transformers)} transformers")
+    for g in case.generators:
+        print(f"  generator {g.name} ({g.label}) at {g.bus}: {g.s_kva:g} kVA, H = {g.machine.h_s} s, "
+              f"R = {g.governor.r_pu}, K_V = {g.avr.kv_droop_pu}")
+    for ld in case.loads:
+        state = ("switchable, initially " + ("on" if ld.initially_on else "off")) if ld.switchable else "fixed"
+        print(f"  load {ld.name:>10} at {ld.bus}: {ld.p_kw:7.1f} kW {ld.q_kvar:7.1f} kvar  model {ld.model}  {state}")
+    print("  events: " + ", ".join(f"{k} ({e.kind} {e.target})" for k, e in case.events.items()))
+    return 0
+
+
+def cmd_powerflow(args) -> int:
+    from sim_plant.case import load_case
+    from sim_plant.powerflow import solve_power_flow, topology_with
+
+    case = load_case(args.case)
+    pf = solve_power_flow(case, topology_with(case, parse_loads(args.loads)))
+    d = pf.to_dict()
+    if args.json:
+        json.dump(d, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"power flow {case.name}: converged in {d['iterations']} iterations "
+          f"(max mismatch {d['max_mismatch_pu']:.1e} p.u.); switchable loads on: {', '.join(d['switchable_loads_on']) or 'none'}")
+    print("  bus      |V| p.u.   angle deg")
+    for b in d["buses"]:
+        print(f"  {b['name']:<8} {b['v_pu']:9.5f}  {b['angle_deg']:9.4f}")
+    print("  generator    P kW      Q kvar    P/S     Q/S")
+    for g in d["generators"]:
+        print(f"  {g['name']} ({g['label']}) {g['p_kw']:8.1f}  {g['q_kvar']:8.1f}  {g['p_over_s']:.4f}  {g['q_over_s']:.4f}")
+    print(f"  total generation {d['total_generation_kw']:.1f} kW {d['total_generation_kvar']:.1f} kvar; "
+          f"load {d['total_load_kw']:.1f} kW {d['total_load_kvar']:.1f} kvar; capacitors {d['capacitors_kvar']:.1f} kvar; losses {d['losses_kw']:.2f} kW {d['losses_kvar']:.2f} kvar")
+    return 0
+
+
+def cmd_linearize(args) -> int:
+    import time
+
+    from sim_plant.case import load_case
+    from sim_plant.linearize import linearize
+    from sim_plant.model import PlantModel
+    from sim_plant.powerflow import topology_with
+
+    case = load_case(args.case)
+    t0 = time.perf_counter()
+    model = PlantModel(case, topology_with(case, parse_loads(args.loads)))
+    lin = linearize(model)
+    elapsed = time.perf_counter() - t0
+    out = Path(args.out)
+    paths = lin.save(out)
+    modes = lin.modes()
+    with open(out / "modes.csv", "w") as fh:
+        fh.write("real,imag,freq_hz,damping,dominant_states\n")
+        for md in modes:
+            fh.write(f"{md['real']:.6g},{md['imag']:.6g},{md['freq_hz']:.6g},{md['damping']:.6g},"
+                     f"{' '.join(md['states'])}\n")
+    lam = np.linalg.eigvals(lin.A)
+    print(f"linearised {case.name} in {elapsed * 1e3:.0f} ms: A {lin.A.shape}, B {lin.B.shape}, "
+          f"C {lin.C.shape}, D {lin.D.shape}; max Re(lambda) = {lam.real.max():.4f} 1/s "
+          f"({'Hurwitz' if lam.real.max() < 0 else 'NOT Hurwitz'})")
+    osc = [m for m in modes if m["imag"] > 1e-6]
+    least = min(osc, key=lambda m: m["damping"]) if osc else None
+    print(f"  slowest mode: {modes[0]['real']:.4f} {modes[0]['imag']:+.4f}j  ({', '.join(modes[0]['states'])})")
+    if least:
+        print(f"  least damped: {least['real']:.4f} {least['imag']:+.4f}j  {least['freq_hz']:.3f} Hz, "
+              f"zeta = {least['damping']:.3f}  ({', '.join(least['states'])})")
+    print("  wrote " + ", ".join(str(p) for p in [*paths.values(), out / "modes.csv"]))
+    return 0
