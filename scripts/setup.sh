@@ -4,14 +4,16 @@
 #   1. system tools   python3.11, cmake, make, gcc, g++ (apt-get install -y when missing and root)
 #   2. .venv          python3.11 -m venv at the repo root
 #   3. requirements   pip install -r requirements.txt (ROS 2 Jazzy wheels from PyPI included)
-#   4. interfaces     cmake configure/build/install of ros_ws/src/microgrid_interfaces into the venv
-#   5. packages       pip install --no-deps -e sim_plant, controllers, analysis
+#   4. andes          pip install -r requirements-andes.txt (optional extra, on by default, ~20 s)
+#   5. interfaces     cmake configure/build/install of ros_ws/src/microgrid_interfaces into the venv
+#   6. packages       pip install --no-deps -e sim_plant, controllers, analysis
 #
 # Each finished step writes a stamp (a hash of what it depends on) inside .venv, so a second
 # run only checks and exits in a few seconds. Delete .venv (make distclean) to start over.
 # Environment knobs:
 #   MGNCS_PYTHON=python3.11   interpreter used to create the venv
 #   MGNCS_SETUP_FORCE=1       ignore the stamps and redo every step
+#   MGNCS_WITH_ANDES=0        skip the optional ANDES extra (tests marked `andes` then lack it)
 #   MGNCS_SETUP_VERBOSE=1     stream tool output instead of logging it to build/setup/*.log
 set -euo pipefail
 
@@ -29,6 +31,7 @@ SETUP_LOGIC_VERSION=1
 MGNCS_PYTHON="${MGNCS_PYTHON:-python3.11}"
 FORCE="${MGNCS_SETUP_FORCE:-0}"
 VERBOSE="${MGNCS_SETUP_VERBOSE:-0}"
+WITH_ANDES="${MGNCS_WITH_ANDES:-1}"
 
 export PIP_NO_INPUT=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
 T0=$SECONDS
@@ -78,7 +81,7 @@ if command -v flock >/dev/null 2>&1; then
 fi
 
 # ---------------------------------------------------------------------------------------------
-step "1/5 system tools"
+step "1/6 system tools"
 missing_apt=()
 command -v cmake >/dev/null 2>&1 || missing_apt+=(cmake)
 command -v make  >/dev/null 2>&1 || missing_apt+=(make)
@@ -107,7 +110,7 @@ fi
 say "python $("$MGNCS_PYTHON" -c 'import platform; print(platform.python_version())'), cmake $cmake_ver, $(gcc -dumpfullversion 2>/dev/null || gcc -dumpversion)"
 
 # ---------------------------------------------------------------------------------------------
-step "2/5 virtual environment (.venv)"
+step "2/6 virtual environment (.venv)"
 venv_ok=0
 if [[ -x "$PY" ]] && "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 11); print(sys.prefix)' \
      2>/dev/null | grep -qxF "$VENV"; then
@@ -128,7 +131,7 @@ fi
 export AMENT_PREFIX_PATH="$VENV"
 
 # ---------------------------------------------------------------------------------------------
-step "3/5 python requirements (requirements.txt)"
+step "3/6 python requirements (requirements.txt)"
 req_hash="$(hash_files requirements.txt)-v$SETUP_LOGIC_VERSION"
 if stamp_ok requirements "$req_hash"; then
   say "up to date (stamp matches requirements.txt)"
@@ -140,12 +143,29 @@ else
   run pip-check "$PY" -m pip check || die "pip check reports inconsistent dependencies"
   say "installed in $((SECONDS - t)) s"
   # Later steps depend on the installed set: force them to redo.
-  rm -f "$STAMPS/interfaces" "$STAMPS/packages"
+  rm -f "$STAMPS/andes" "$STAMPS/interfaces" "$STAMPS/packages"
   stamp_write requirements "$req_hash"
 fi
 
 # ---------------------------------------------------------------------------------------------
-step "4/5 interface package (ros_ws/src/microgrid_interfaces -> .venv)"
+step "4/6 optional extra: ANDES (requirements-andes.txt)"
+andes_hash="$(hash_files requirements.txt requirements-andes.txt)-v$SETUP_LOGIC_VERSION"
+if [[ "$WITH_ANDES" == 0 ]]; then
+  say "skipped (MGNCS_WITH_ANDES=0)"
+elif stamp_ok andes "$andes_hash"; then
+  say "up to date (stamp matches requirements-andes.txt)"
+else
+  say "pip install -r requirements-andes.txt (~35 packages, ~20 s with a cold pip cache)"
+  t=$SECONDS
+  run pip-install-andes "$PY" -m pip install --require-virtualenv -r "$ROOT/requirements-andes.txt" \
+    || die "pip install -r requirements-andes.txt failed (MGNCS_WITH_ANDES=0 skips this extra)"
+  run pip-check-andes "$PY" -m pip check || die "pip check reports inconsistent dependencies"
+  say "installed in $((SECONDS - t)) s"
+  stamp_write andes "$andes_hash"
+fi
+
+# ---------------------------------------------------------------------------------------------
+step "5/6 interface package (ros_ws/src/microgrid_interfaces -> .venv)"
 mapfile -t iface_files < <(cd "$ROOT" && find ros_ws/src/microgrid_interfaces -type f | LC_ALL=C sort)
 ((${#iface_files[@]})) || die "no sources in ros_ws/src/microgrid_interfaces"
 iface_hash="$(hash_files requirements.txt "${iface_files[@]}")-v$SETUP_LOGIC_VERSION"
@@ -184,7 +204,7 @@ print("microgrid_interfaces OK")' || die "the installed microgrid_interfaces doe
 fi
 
 # ---------------------------------------------------------------------------------------------
-step "5/5 project packages (editable: ${PYPKGS[*]})"
+step "6/6 project packages (editable: ${PYPKGS[*]})"
 pkg_files=()
 for p in "${PYPKGS[@]}"; do
   d="ros_ws/src/$p"
