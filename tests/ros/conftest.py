@@ -21,7 +21,6 @@ from __future__ import annotations
 import errno
 import fcntl
 import importlib
-import itertools
 import os
 import signal
 import subprocess
@@ -36,7 +35,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DOMAIN_MIN, DOMAIN_MAX = 1, 101  # ids whose Fast DDS ports are safe on Linux; 0 is left to users
 LOCK_DIR = Path(tempfile.gettempdir()) / "mgncs-ros-domains"
 
-_counter = itertools.count()
+_cursor: list[int] = []  # next offset to try; ids are handed out round-robin
 _held: dict[int, int] = {}  # domain id -> fd holding its lock (this process)
 
 
@@ -57,9 +56,12 @@ def acquire_domain_id() -> int:
     except PermissionError:
         pass
     n = DOMAIN_MAX - DOMAIN_MIN + 1
-    start = _domain_base() + next(_counter)
+    if not _cursor:
+        _cursor.append(_domain_base() % n)
+    start = _cursor[0]
     for i in range(n):
-        domain = DOMAIN_MIN + (start + i) % n
+        offset = (start + i) % n
+        domain = DOMAIN_MIN + offset
         if domain in _held:
             continue
         fd = os.open(LOCK_DIR / f"{domain}.lock", os.O_CREAT | os.O_RDWR, 0o666)
@@ -73,6 +75,9 @@ def acquire_domain_id() -> int:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         _held[domain] = fd
+        # Continue after this id next time: within a run no id comes back before all 101 were
+        # used, even when other runs hold some of them.
+        _cursor[0] = (offset + 1) % n
         return domain
     raise RuntimeError(f"all ROS domain ids {DOMAIN_MIN}..{DOMAIN_MAX} are locked in {LOCK_DIR}")
 
