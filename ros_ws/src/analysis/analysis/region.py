@@ -1,0 +1,787 @@
+"""Stability regions in the (reporting period h, delay τ) plane and their critical values.
+
+Built on `analysis.ncs.NcsEvaluator` (any object with `rho(h, tau)`, `rho_row(h, taus)`,
+`eigvals(h, tau)` and a counter `n_eig_evals` works). A grid gives the verdicts; the boundary is then
+refined by root-finding on ρ(h, τ) − 1 = 0 (brentq) between grid neighbours of differing verdict, not by a
+finer grid. Grid values are reused as bracket end values, so refinement costs only the extra points.
+
+Definitions (all times in seconds):
+
+* boundary: for each grid h, the stable τ interval(s) [τ_low, τ_high]; an end that lies on the grid's
+  edge (stable up to the last grid τ) is flagged ``*_at_grid_edge`` and not refined.
+* h_max_at_tau0: the largest h with ρ(h, 0) < 1 (upper end of the highest stable h interval at τ = 0).
+* tip: the largest h for which some τ in the grid's τ range is stable, h_max_any_tau = sup{h : min_τ ρ < 1},
+  and the τ minimising ρ there. Found by brentq in h on min_τ ρ(h, τ) − 1, the inner minimum by bounded
+  Brent/golden-section search in τ around the grid's best τ.
+* lower_boundary_exists: some grid h has a stable interval whose lower end is a refined boundary
+  (τ slightly above it is stable, τ slightly below is not), as near the paper's Fig. 6 tip.
+* critical point (`critical_point`): following the paper §5.4, the reference is the "critical reporting
+  period" h_ref = the largest grid h that still has a stable τ interval and τ_ref = the refined upper end of
+  that interval (paper: 0.48 s and 0.3456 s). Both are scaled by (1 − margin) (paper: margin 10 % gives
+  0.432 s, 0.311 s, used as 0.43 s / 310 ms). The scaled point is checked; if it is not stable, the scale
+  is multiplied by (1 − margin) again until it is, and the number of extra shrink steps is reported.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import brentq, minimize_scalar
+
+__all__ = [
+    "RegionResult",
+    "compute_region",
+    "refine_boundaries",
+    "refine_h_max_at_tau0",
+    "find_tip",
+    "critical_point",
+    "gains_sweep",
+    "GainsSweepResult",
+    "eigen_trajectories",
+    "EigenTrajectories",
+    "write_region_outputs",
+    "write_gains_sweep_outputs",
+    "write_eigen_trajectories",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# results
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RegionResult:
+    h_values: np.ndarray  # (nh,) s
+    tau_values: np.ndarray  # (nt,) s, or ratios τ/h when relative
+    relative: bool
+    tau_s: np.ndarray  # (nh, nt) absolute delays, s
+    rho: np.ndarray  # (nh, nt)
+    stable: np.ndarray  # (nh, nt) bool, rho < 1
+    model_name: str | None = None
+    method: str = ""
+    n_eig_grid: int = 0
+    n_eig_refine: int = 0
+    tol_s: float = 1e-4
+    margin: float = 0.1
+    boundary: list[dict] = field(default_factory=list)
+    h_max_at_tau0: dict | None = None
+    tip: dict | None = None
+    lower_boundary_exists: bool = False
+    critical: dict | None = None
+    times_s: dict = field(default_factory=dict)
+    multiplier: float | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rho.shape
+
+    def summary(self) -> dict:
+        """JSON-ready summary (see write_region_outputs)."""
+        nh, nt = self.rho.shape
+        hmax0 = self.h_max_at_tau0
+        tip = self.tip
+        return {
+            "model": self.model_name,
+            "gain_multiplier": self.multiplier,
+            "method": self.method,
+            "h_max_at_tau0_s": None if hmax0 is None else hmax0["h_s"],
+            "h_max_at_tau0_at_grid_edge": None if hmax0 is None else hmax0["at_grid_edge"],
+            "h_max_any_tau_s": None if tip is None else tip["h_s"],
+            "tip": tip,
+            "boundary": self.boundary,
+            "lower_boundary_exists": bool(self.lower_boundary_exists),
+            "critical_point": self.critical,
+            "tolerance_s": self.tol_s,
+            "grid": {
+                "n_h": nh,
+                "n_tau": nt,
+                "shape": [nh, nt],
+                "relative_tau": bool(self.relative),
+                "h_min_s": float(self.h_values[0]),
+                "h_max_s": float(self.h_values[-1]),
+                "tau_min": float(self.tau_values[0]),
+                "tau_max": float(self.tau_values[-1]),
+                "tau_unit": "ratio tau/h" if self.relative else "s",
+                "n_stable": int(self.stable.sum()),
+            },
+            "eig_evals": {
+                "grid": int(self.n_eig_grid),
+                "refinement": int(self.n_eig_refine),
+                "refinement_over_grid": (self.n_eig_refine / self.n_eig_grid) if self.n_eig_grid else None,
+            },
+            "times_s": self.times_s,
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# progress
+# ----------------------------------------------------------------------------------------------
+
+
+class _Progress:
+    def __init__(self, total: int, desc: str, enabled: bool):
+        self.total = total
+        self.count = 0
+        self.bar = None
+        self.enabled = enabled
+        self._last = -1
+        if not enabled:
+            return
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="row", file=sys.stderr, leave=False)
+        except ImportError:
+            self.desc = desc
+
+    def update(self, *_):
+        self.count += 1
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(1)
+            return
+        pct = int(100 * self.count / max(self.total, 1))
+        if pct // 10 != self._last // 10 or self.count == self.total:
+            self._last = pct
+            print(f"\r{self.desc}: {self.count}/{self.total} rows ({pct} %)", end="", file=sys.stderr,
+                  flush=True)
+
+    def close(self):
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.close()
+        else:
+            print(file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# the grid
+# ----------------------------------------------------------------------------------------------
+
+
+def _validate_grid(h_values, tau_values, relative: bool) -> tuple[np.ndarray, np.ndarray]:
+    hs = np.atleast_1d(np.asarray(h_values, dtype=float))
+    ts = np.atleast_1d(np.asarray(tau_values, dtype=float))
+    if hs.ndim != 1 or ts.ndim != 1 or hs.size == 0 or ts.size == 0:
+        raise ValueError("h_values and tau_values must be non-empty 1-D sequences")
+    if not (np.all(np.isfinite(hs)) and np.all(np.isfinite(ts))):
+        raise ValueError("h_values and tau_values must be finite")
+    if np.any(hs <= 0):
+        raise ValueError(f"reporting periods must be > 0 s (smallest given: {hs.min()!r})")
+    if np.any(ts < 0):
+        raise ValueError(f"delays must be >= 0 (smallest given: {ts.min()!r})")
+    if np.any(np.diff(hs) <= 0) or np.any(np.diff(ts) <= 0):
+        raise ValueError("h_values and tau_values must be strictly increasing")
+    return hs, ts
+
+
+def compute_region(
+    evaluator,
+    h_values,
+    tau_values,
+    relative: bool = False,
+    progress: bool = True,
+    *,
+    refine: bool = True,
+    tol_s: float = 1e-4,
+    margin: float = 0.1,
+    model_name: str | None = None,
+) -> RegionResult:
+    """ρ and stable flags (ρ < 1) on the grid h_values × tau_values, then (refine=True) the refined
+    boundary, h_max_at_tau0, tip, lower-boundary flag and critical point (see the module docstring).
+
+    τ is absolute (s), or the ratio τ/h when relative=True. A progress bar (tqdm if installed, else a
+    counter on stderr) is shown when progress=True and the grid has at least 1000 points."""
+    hs, ts = _validate_grid(h_values, tau_values, relative)
+    tau_s = hs[:, None] * ts[None, :] if relative else np.broadcast_to(ts, (hs.size, ts.size)).copy()
+    bar = _Progress(hs.size, "region", progress and hs.size * ts.size >= 1000)
+    n0 = evaluator.n_eig_evals
+    t0 = time.perf_counter()
+    try:
+        rho = np.empty((hs.size, ts.size))
+        for i, h in enumerate(hs):
+            rho[i] = evaluator.rho_row(h, tau_s[i])
+            bar.update()
+    finally:
+        bar.close()
+    t1 = time.perf_counter()
+    result = RegionResult(
+        h_values=hs,
+        tau_values=ts,
+        relative=bool(relative),
+        tau_s=tau_s,
+        rho=rho,
+        stable=rho < 1.0,
+        model_name=model_name if model_name is not None else getattr(evaluator, "name", None),
+        method=getattr(evaluator, "method", ""),
+        n_eig_grid=evaluator.n_eig_evals - n0,
+        tol_s=float(tol_s),
+        margin=float(margin),
+        times_s={"grid": t1 - t0},
+    )
+    if refine:
+        refine_region(evaluator, result, tol_s=tol_s, margin=margin)
+    return result
+
+
+def refine_region(evaluator, result: RegionResult, tol_s: float = 1e-4, margin: float = 0.1) -> RegionResult:
+    """Fill in boundary, h_max_at_tau0, tip, lower_boundary_exists and critical point (in place)."""
+    n0 = evaluator.n_eig_evals
+    t0 = time.perf_counter()
+    result.tol_s = float(tol_s)
+    result.margin = float(margin)
+    result.boundary = refine_boundaries(evaluator, result, tol_s)
+    result.lower_boundary_exists = any(not b["low_at_grid_edge"] for b in result.boundary)
+    result.h_max_at_tau0 = refine_h_max_at_tau0(evaluator, result, tol_s)
+    result.tip = find_tip(evaluator, result, tol_s)
+    result.critical = critical_point(evaluator, result, margin)
+    result.n_eig_refine = evaluator.n_eig_evals - n0
+    result.times_s["refinement"] = time.perf_counter() - t0
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# refinement
+# ----------------------------------------------------------------------------------------------
+
+
+def _cached(fun: Callable[[float], float], known: dict[float, float]) -> Callable[[float], float]:
+    def f(x: float) -> float:
+        v = known.get(x)
+        if v is None:
+            v = fun(x)
+            known[x] = v
+        return v
+
+    return f
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges [j0, j1] (inclusive) of consecutive True entries."""
+    runs = []
+    j = 0
+    n = mask.size
+    while j < n:
+        if mask[j]:
+            k = j
+            while k + 1 < n and mask[k + 1]:
+                k += 1
+            runs.append((j, k))
+            j = k + 1
+        else:
+            j += 1
+    return runs
+
+
+def _root(f: Callable[[float], float], a: float, b: float, tol: float) -> float:
+    fa, fb = f(a), f(b)
+    if fa == 0.0:
+        return a
+    if fb == 0.0:
+        return b
+    return float(brentq(f, a, b, xtol=tol, rtol=4 * np.finfo(float).eps))
+
+
+def refine_boundaries(evaluator, result: RegionResult, tol_s: float = 1e-4) -> list[dict]:
+    """Stable τ intervals per grid h, ends refined by brentq on ρ − 1 to tol_s (grid values reused)."""
+    out = []
+    nt = result.tau_values.size
+    for i, h in enumerate(result.h_values):
+        h = float(h)
+        row_tau = result.tau_s[i]
+        known = {float(t): float(r) - 1.0 for t, r in zip(row_tau, result.rho[i], strict=True)}
+        f = _cached(lambda t, h=h: evaluator.rho(h, t) - 1.0, known)
+        for j0, j1 in _runs(result.stable[i]):
+            if j0 == 0:
+                low, low_edge = float(row_tau[0]), True
+            else:
+                low, low_edge = _root(f, float(row_tau[j0 - 1]), float(row_tau[j0]), tol_s), False
+            if j1 == nt - 1:
+                high, high_edge = float(row_tau[-1]), True
+            else:
+                high, high_edge = _root(f, float(row_tau[j1]), float(row_tau[j1 + 1]), tol_s), False
+            out.append(
+                {
+                    "h_s": h,
+                    "tau_low_s": low,
+                    "tau_high_s": high,
+                    "low_at_grid_edge": low_edge,
+                    "high_at_grid_edge": high_edge,
+                }
+            )
+    return out
+
+
+def _tau0_column(evaluator, result: RegionResult) -> np.ndarray:
+    zero = np.flatnonzero(result.tau_values == 0.0)
+    if zero.size:
+        return result.rho[:, zero[0]]
+    return np.array([evaluator.rho(float(h), 0.0) for h in result.h_values])
+
+
+def refine_h_max_at_tau0(evaluator, result: RegionResult, tol_s: float = 1e-4) -> dict | None:
+    """Largest h with ρ(h, 0) < 1 (None when no grid h is stable at τ = 0)."""
+    rho0 = _tau0_column(evaluator, result)
+    stable0 = rho0 < 1.0
+    if not stable0.any():
+        return None
+    hs = result.h_values
+    i = int(np.flatnonzero(stable0)[-1])
+    if i == hs.size - 1:
+        return {"h_s": float(hs[-1]), "at_grid_edge": True}
+    known = {float(hs[i]): float(rho0[i]) - 1.0, float(hs[i + 1]): float(rho0[i + 1]) - 1.0}
+    f = _cached(lambda h: evaluator.rho(h, 0.0) - 1.0, known)
+    return {"h_s": _root(f, float(hs[i]), float(hs[i + 1]), tol_s), "at_grid_edge": False}
+
+
+def find_tip(evaluator, result: RegionResult, tol_s: float = 1e-4) -> dict | None:
+    """The region's tip: h_max_any_tau = sup{h : min_τ ρ(h, τ) < 1} over the grid's τ range, and the τ
+    minimising ρ there. None when nothing on the grid is stable."""
+    any_stable = result.stable.any(axis=1)
+    if not any_stable.any():
+        return None
+    hs, ts = result.h_values, result.tau_values
+    nh, nt = result.rho.shape
+    i = int(np.flatnonzero(any_stable)[-1])
+
+    def to_abs(h: float, t: float) -> float:
+        return t * h if result.relative else t
+
+    def bracket(rows: Sequence[int]) -> tuple[float, float]:
+        js = [int(np.argmin(result.rho[r])) for r in rows]
+        return float(ts[max(min(js) - 2, 0)]), float(ts[min(max(js) + 2, nt - 1)])
+
+    minima: dict[float, tuple[float, float]] = {}
+
+    def min_rho(h: float, lo: float, hi: float) -> tuple[float, float]:
+        """(min ρ, argmin τ_abs) over grid coordinate t in [lo, hi] at this h."""
+        if h in minima:
+            return minima[h]
+        xatol = tol_s / h if result.relative else tol_s
+        if hi - lo <= xatol:
+            t_best = 0.5 * (lo + hi)
+            val = evaluator.rho(h, to_abs(h, t_best))
+        else:
+            res = minimize_scalar(lambda t: evaluator.rho(h, to_abs(h, t)), bounds=(lo, hi), method="bounded",
+                                  options={"xatol": xatol})
+            t_best, val = float(res.x), float(res.fun)
+        minima[h] = (val, to_abs(h, t_best))
+        return minima[h]
+
+    # walk up while the next grid row, searched continuously in τ, still has a stable point
+    while i < nh - 1:
+        lo, hi = bracket([i, i + 1])
+        if min_rho(float(hs[i + 1]), lo, hi)[0] < 1.0:
+            i += 1
+            continue
+        break
+    if i == nh - 1:
+        j = int(np.argmin(result.rho[i]))
+        return {"h_s": float(hs[i]), "tau_s": float(result.tau_s[i, j]), "rho": float(result.rho[i, j]),
+                "at_grid_edge": True}
+    lo, hi = bracket([i, i + 1])
+    h_a, h_b = float(hs[i]), float(hs[i + 1])
+    a_val = minima[h_a][0] if h_a in minima else float(result.rho[i].min())
+    known = {h_a: a_val - 1.0}
+
+    f = _cached(lambda h: min_rho(h, lo, hi)[0] - 1.0, known)
+    h_tip = _root(f, h_a, h_b, tol_s)
+    val, tau_tip = min_rho(h_tip, lo, hi)
+    return {"h_s": h_tip, "tau_s": tau_tip, "rho": val, "at_grid_edge": False}
+
+
+def critical_point(evaluator, result: RegionResult, margin: float = 0.1, max_shrink: int = 30) -> dict | None:
+    """Design point with a margin, as in the paper §5.4 (see the module docstring).
+
+    Reference (h_ref, τ_ref): the largest grid h with a stable τ interval and the refined upper end of
+    its highest interval. Returned point: scale·(h_ref, τ_ref) with scale = (1 − margin)^(1 + shrink_steps),
+    the first such point that is stable; `stable` False if none within max_shrink extra steps."""
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"margin must be in [0, 1) (got {margin!r})")
+    if not result.boundary:
+        return None
+    h_ref = max(b["h_s"] for b in result.boundary)
+    top = max((b for b in result.boundary if b["h_s"] == h_ref), key=lambda b: b["tau_high_s"])
+    tau_ref = top["tau_high_s"]
+    factor = 1.0 - margin
+    scale = factor
+    steps = 0
+    rho = evaluator.rho(scale * h_ref, scale * tau_ref)
+    while rho >= 1.0 and factor < 1.0 and steps < max_shrink:
+        steps += 1
+        scale *= factor
+        rho = evaluator.rho(scale * h_ref, scale * tau_ref)
+    return {
+        "h_s": scale * h_ref,
+        "tau_s": scale * tau_ref,
+        "margin": float(margin),
+        "rho": float(rho),
+        "stable": bool(rho < 1.0),
+        "scale": scale,
+        "shrink_steps": steps,
+        "reference": {"h_s": h_ref, "tau_s": tau_ref, "tau_at_grid_edge": bool(top["high_at_grid_edge"])},
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# controller gains
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class GainsSweepResult:
+    multipliers: list[float]
+    regions: list[RegionResult]
+    model_name: str | None = None
+    mark_point: tuple[float, float] | None = None  # (h_s, tau_s) checked under every multiplier
+    rho_at_mark_point: list[float] = field(default_factory=list)
+
+
+def gains_sweep(
+    make_evaluator: Callable[[float], object],
+    h_values,
+    tau_values,
+    multipliers: Sequence[float] = (1.0, 1.5, 2.0),
+    relative: bool = False,
+    progress: bool = False,
+    *,
+    refine: bool = True,
+    tol_s: float = 1e-4,
+    margin: float = 0.1,
+    model_name: str | None = None,
+    mark_point: tuple[float, float] | None = None,
+) -> GainsSweepResult:
+    """One region per gain multiplier (paper Fig. 9). `make_evaluator(g)` builds the evaluator for
+    multiplier g (e.g. ``lambda g: base.with_gain(g)``), so any model or gain structure works.
+
+    `mark_point` (h_s, tau_s) is evaluated under every multiplier (`rho_at_mark_point`); by default
+    it is the critical point of the first multiplier's region (the paper's red mark in Fig. 9)."""
+    regions = []
+    evaluators = []
+    mults = [float(g) for g in multipliers]
+    for g in mults:
+        ev = make_evaluator(g)
+        r = compute_region(ev, h_values, tau_values, relative, progress, refine=refine, tol_s=tol_s,
+                           margin=margin, model_name=model_name)
+        r.multiplier = g
+        regions.append(r)
+        evaluators.append(ev)
+    name = model_name if model_name is not None else (regions[0].model_name if regions else None)
+    if mark_point is None and regions and regions[0].critical is not None:
+        mark_point = (regions[0].critical["h_s"], regions[0].critical["tau_s"])
+    rho_mark = []
+    if mark_point is not None:
+        rho_mark = [float(ev.rho(mark_point[0], mark_point[1])) for ev in evaluators]
+    return GainsSweepResult(mults, regions, name, mark_point, rho_mark)
+
+
+@dataclass
+class EigenTrajectories:
+    h_s: float
+    tau_s: float
+    multipliers: np.ndarray  # (k,)
+    eigenvalues: np.ndarray  # (k, n_eigs) complex, largest modulus first
+    rho: np.ndarray  # (k,)
+    critical_multiplier: float | None  # smallest multiplier with ρ = 1 (refined), None if no crossing
+    model_name: str | None = None
+
+
+def eigen_trajectories(
+    make_evaluator: Callable[[float], object],
+    h_s: float,
+    tau_s: float,
+    multipliers=None,
+    n_eigs: int = 1,
+    tol: float = 1e-6,
+    model_name: str | None = None,
+) -> EigenTrajectories:
+    """Dominant eigenvalue(s) of the transition matrix at a fixed (h, τ) as a gain multiplier grows
+    (paper Fig. 8). Returns the n_eigs eigenvalues of largest modulus (conjugate partners kept next to
+    each other, Im ≥ 0 first) and the first multiplier where ρ crosses 1, refined by brentq."""
+    mults = np.linspace(1.0, 3.0, 41) if multipliers is None else np.asarray(multipliers, dtype=float)
+    if mults.ndim != 1 or mults.size == 0:
+        raise ValueError("multipliers must be a non-empty 1-D sequence")
+    eigs = np.zeros((mults.size, n_eigs), dtype=complex)
+    rho = np.zeros(mults.size)
+    for k, g in enumerate(mults):
+        ev = np.asarray(make_evaluator(float(g)).eigvals(h_s, tau_s))
+        order = np.lexsort((-ev.imag, -np.round(np.abs(ev), 12)))
+        ev = ev[order]
+        eigs[k, : min(n_eigs, ev.size)] = ev[:n_eigs]
+        rho[k] = np.abs(ev[0])
+    crit = None
+    cross = np.flatnonzero((rho[:-1] < 1.0) & (rho[1:] >= 1.0))
+    if cross.size:
+        k = int(cross[0])
+
+        def f(g: float) -> float:
+            return float(np.max(np.abs(make_evaluator(g).eigvals(h_s, tau_s)))) - 1.0
+
+        crit = float(brentq(f, mults[k], mults[k + 1], xtol=tol))
+    elif rho[0] >= 1.0:
+        crit = None
+    return EigenTrajectories(float(h_s), float(tau_s), mults, eigs, rho, crit, model_name)
+
+
+# ----------------------------------------------------------------------------------------------
+# writers
+# ----------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    """matplotlib.pyplot with the Agg backend, or None (with a warning) when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError:
+        warnings.warn("matplotlib is not installed: PNG figures are skipped", RuntimeWarning, stacklevel=3)
+        return None
+    return plt
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _clean(o):
+    """NaN/inf → None so the JSON is standard."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    if isinstance(o, float | np.floating) and not math.isfinite(float(o)):
+        return None
+    return o
+
+
+def _write_region_csv(result: RegionResult, path: Path, multiplier: bool = False, writer=None) -> None:
+    nh, nt = result.rho.shape
+    rows = []
+    for i in range(nh):
+        for j in range(nt):
+            row = [repr(float(result.h_values[i])), repr(float(result.tau_s[i, j])),
+                   repr(float(result.rho[i, j])), "1" if result.stable[i, j] else "0"]
+            if multiplier:
+                row.insert(0, repr(float(result.multiplier)))
+            rows.append(row)
+    if writer is not None:
+        writer.writerows(rows)
+        return
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["h_s", "tau_s", "rho", "stable"])
+        w.writerows(rows)
+
+
+def _boundary_lines(result: RegionResult, key: str) -> list[list[tuple[float, float]]]:
+    """Polylines through the refined τ_low ('low') or τ_high ('high') ends: the k-th interval of a grid
+    row joins the k-th of the next row when both rows have the same number of intervals."""
+    rows: dict[float, list[dict]] = {}
+    for b in result.boundary:
+        rows.setdefault(b["h_s"], []).append(b)
+    index = {float(h): i for i, h in enumerate(result.h_values)}
+    lines: list[list[tuple[float, float]]] = []
+    open_lines: dict[int, list[tuple[float, float]]] = {}
+    prev_i, prev_count = None, None
+    for h in sorted(rows):
+        ivs = sorted(rows[h], key=lambda b: b["tau_low_s"])
+        i = index.get(h)
+        joined = prev_i is not None and i == prev_i + 1 and len(ivs) == prev_count
+        if not joined:
+            lines.extend(open_lines.values())
+            open_lines = {}
+        for k, b in enumerate(ivs):
+            if b[f"{key}_at_grid_edge"]:
+                if k in open_lines:
+                    lines.append(open_lines.pop(k))
+                continue
+            open_lines.setdefault(k, []).append((h, b[f"tau_{key}_s"]))
+        prev_i, prev_count = i, len(ivs)
+    lines.extend(open_lines.values())
+    return [ln for ln in lines if ln]
+
+
+def _plot_region(ax, result: RegionResult, colour_map: bool = True, mark_point=None, show_legend=True):
+    H = np.broadcast_to(result.h_values[:, None], result.tau_s.shape)
+    T = result.tau_s
+    mesh = None
+    if colour_map:
+        rho_c = np.clip(result.rho, 0.0, 2.0)
+        mesh = ax.pcolormesh(H, T, rho_c, shading="nearest" if not result.relative else "gouraud",
+                             cmap="RdYlBu_r", vmin=0.0, vmax=2.0, rasterized=True)
+    if result.stable.any() and not result.stable.all():
+        ax.contourf(H, T, result.stable.astype(float), levels=[0.5, 1.5], colors=["#1f4fbf"], alpha=0.35)
+        ax.contour(H, T, result.rho, levels=[1.0], colors="k", linewidths=0.6, linestyles=":")
+    elif result.stable.all():
+        ax.fill_between(result.h_values, T[:, 0], T[:, -1], color="#1f4fbf", alpha=0.35)
+    first = {"high": True, "low": True}
+    for key, colour, label in (("high", "navy", "upper boundary (refined)"),
+                               ("low", "darkgreen", "lower boundary (refined)")):
+        for line in _boundary_lines(result, key):
+            x, y = zip(*line, strict=True)
+            ax.plot(x, y, ".-", color=colour, ms=2.5, lw=1.0, label=label if first[key] else None)
+            first[key] = False
+    if result.tip is not None:
+        ax.plot(result.tip["h_s"], result.tip["tau_s"], "k^", ms=7,
+                label=f"tip h = {result.tip['h_s']:.4f} s, τ = {result.tip['tau_s']:.4f} s")
+    if result.critical is not None:
+        c = result.critical
+        ax.plot(c["h_s"], c["tau_s"], "rx", ms=9, mew=2,
+                label=f"critical point h = {c['h_s']:.3f} s, τ = {1e3 * c['tau_s']:.0f} ms "
+                f"({100 * c['margin']:.0f} % margin)")
+    if mark_point is not None:
+        ax.plot(mark_point[0], mark_point[1], "rx", ms=9, mew=2)
+    ax.set_xlabel("reporting period h [s]")
+    ax.set_ylabel("communication delay τ [s]")
+    ax.set_xlim(result.h_values[0], result.h_values[-1])
+    ax.set_ylim(float(T.min()), float(T.max()))
+    if show_legend:
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
+    return mesh
+
+
+def write_region_outputs(result: RegionResult, out_dir, plot: bool = True) -> dict[str, Path]:
+    """Write region.csv (h_s,tau_s,rho,stable), summary.json and region.png into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"csv": out / "region.csv", "summary": out / "summary.json"}
+    _write_region_csv(result, paths["csv"])
+    with open(paths["summary"], "w") as fh:
+        json.dump(_clean(result.summary()), fh, indent=2, default=_json_default)
+        fh.write("\n")
+    plt = _pyplot() if plot else None
+    if plt is not None:
+        fig, ax = plt.subplots(figsize=(7.5, 5.5), dpi=130)
+        mesh = _plot_region(ax, result)
+        if mesh is not None:
+            fig.colorbar(mesh, ax=ax, label="spectral radius ρ (clipped at 2)")
+        title = "Stability region"
+        if result.model_name:
+            title += f" — {result.model_name}"
+        if result.multiplier not in (None, 1.0):
+            title += f" (gain × {result.multiplier:g})"
+        ax.set_title(title, fontsize=10)
+        fig.tight_layout()
+        paths["png"] = out / "region.png"
+        fig.savefig(paths["png"])
+        plt.close(fig)
+    return paths
+
+
+def write_gains_sweep_outputs(sweep: GainsSweepResult, out_dir, plot: bool = True) -> dict[str, Path]:
+    """gains_sweep.csv (multiplier,h_s,tau_s,rho,stable), gains_sweep.json (per-multiplier summaries and
+    ρ at the marked point) and gains_sweep.png (one panel per multiplier with the sweep's mark point,
+    by default the base case's critical point, as in the paper's Fig. 9)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"csv": out / "gains_sweep.csv", "summary": out / "gains_sweep.json"}
+    with open(paths["csv"], "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["multiplier", "h_s", "tau_s", "rho", "stable"])
+        for r in sweep.regions:
+            _write_region_csv(r, paths["csv"], multiplier=True, writer=w)
+    mark_point = sweep.mark_point
+    summary = {
+        "model": sweep.model_name,
+        "multipliers": sweep.multipliers,
+        "mark_point": None if mark_point is None else {"h_s": mark_point[0], "tau_s": mark_point[1]},
+        "regions": [],
+    }
+    for k, r in enumerate(sweep.regions):
+        s = r.summary()
+        s.pop("boundary")
+        if k < len(sweep.rho_at_mark_point):
+            s["rho_at_mark_point"] = sweep.rho_at_mark_point[k]
+            s["mark_point_stable"] = sweep.rho_at_mark_point[k] < 1.0
+        summary["regions"].append(s)
+    with open(paths["summary"], "w") as fh:
+        json.dump(_clean(summary), fh, indent=2, default=_json_default)
+        fh.write("\n")
+    plt = _pyplot() if plot else None
+    if plt is not None and sweep.regions:
+        k = len(sweep.regions)
+        fig, axes = plt.subplots(1, k, figsize=(4.2 * k, 4.2), dpi=120, sharey=True, squeeze=False)
+        for ax, r in zip(axes[0], sweep.regions, strict=True):
+            saved = r.critical
+            r.critical = None  # the panels mark the common point instead
+            try:
+                _plot_region(ax, r, colour_map=False, mark_point=mark_point, show_legend=False)
+            finally:
+                r.critical = saved
+            ax.set_title(f"gain × {r.multiplier:g}", fontsize=10)
+        title = "Stability regions under controller gain changes"
+        if sweep.model_name:
+            title += f" — {sweep.model_name}"
+        fig.suptitle(title, fontsize=11)
+        fig.tight_layout()
+        paths["png"] = out / "gains_sweep.png"
+        fig.savefig(paths["png"])
+        plt.close(fig)
+    return paths
+
+
+def write_eigen_trajectories(traj: EigenTrajectories, out_dir, plot: bool = True) -> dict[str, Path]:
+    """eigen_trajectories.csv (multiplier,rank,re,im,abs) and eigen_trajectories.png (unit circle)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"csv": out / "eigen_trajectories.csv"}
+    with open(paths["csv"], "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["multiplier", "rank", "re", "im", "abs"])
+        for k, g in enumerate(traj.multipliers):
+            for r, lam in enumerate(traj.eigenvalues[k]):
+                w.writerow([repr(float(g)), r, repr(float(lam.real)), repr(float(lam.imag)),
+                            repr(float(abs(lam)))])
+    plt = _pyplot() if plot else None
+    if plt is not None:
+        fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=130)
+        th = np.linspace(0, 2 * np.pi, 400)
+        ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8, label="unit circle")
+        for r in range(traj.eigenvalues.shape[1]):
+            lam = traj.eigenvalues[:, r]
+            sc = ax.scatter(lam.real, lam.imag, c=traj.multipliers, cmap="viridis", s=14, zorder=3)
+            ax.plot(lam.real, lam.imag, "-", color="grey", lw=0.6, zorder=2)
+            ax.scatter(lam.real, -lam.imag, c=traj.multipliers, cmap="viridis", s=6, marker=".", zorder=3,
+                       alpha=0.5)
+        fig.colorbar(sc, ax=ax, label="gain multiplier")
+        ax.set_aspect("equal")
+        lim = max(1.1, float(np.max(np.abs(traj.eigenvalues))) * 1.05)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.axhline(0, color="k", lw=0.3)
+        ax.axvline(0, color="k", lw=0.3)
+        ax.set_xlabel("Re λ")
+        ax.set_ylabel("Im λ")
+        title = f"Dominant eigenvalues, h = {traj.h_s:g} s, τ = {1e3 * traj.tau_s:g} ms"
+        if traj.model_name:
+            title = f"{traj.model_name}: " + title
+        if traj.critical_multiplier is not None:
+            title += f"\nρ = 1 at gain × {traj.critical_multiplier:.4g}"
+        ax.set_title(title, fontsize=9)
+        fig.tight_layout()
+        paths["png"] = out / "eigen_trajectories.png"
+        fig.savefig(paths["png"])
+        plt.close(fig)
+    return paths
