@@ -61,7 +61,7 @@ capacitors:
 # compensation: 4 states (vm, vr, rf, efd). Governor: PSAT turbine governor type I, 3 states.
 machine_defaults: &machine
   model: two_axis
-  h_s: 1.5             # inertia constant
+  h_s: 3.0             # inertia constant (engine/gas-turbine gensets: 2-4 s)
   d_pu: 2.0            # damping (pu torque / pu speed)
   ra_pu: 0.005
   xd_pu: 1.8
@@ -85,11 +85,11 @@ avr_defaults: &avr
   kv_droop_pu: 0.05    # reactive droop K_V (paper Eq. 1): vm measures V + K_V * Q
 governor_defaults: &gov
   r_pu: 0.05           # speed droop K_f (paper Eq. 1), pu speed per pu power
-  ts_s: 0.1
-  tc_s: 0.3
-  t3_s: 0.05
-  t4_s: 0.2
-  t5_s: 1.0
+  ts_s: 0.05           # fast electronic governor and fuel actuator of an engine genset
+  tc_s: 0.2
+  t3_s: 0.1
+  t4_s: 0.05
+  t5_s: 0.1
   p_min_pu: 0.0
   p_max_pu: 1.1
 generators:

@@ -1,0 +1,186 @@
+"""The microgrid control law: the MGC's PI regulation and dispatch, and each LC's droop references.
+
+This is the one implementation of the control law. The ROS nodes call it, the offline hybrid
+simulator calls it, and the analyser derives its exact discrete state-space form by probing it
+(``discrete_state_space``), so the stability region describes the code that runs.
+
+Per sample k (period h_s), with measurements of PCC frequency and voltage and of each generator's
+P and Q (p.u., system base):
+  MGC   e_f = f_op - f_pcc,  e_v = V_op - v_pcc                              (paper Eq. 7)
+        I_f[k] = I_f[k-1] + K_I,f * h * e_f[k];  delta_f[k] = I_f[k] + K_P,f * e_f[k]
+        (likewise for the voltage), P_des,i = W_i * sum_j P_j,  Q_des,i = W_i * sum_j Q_j (Eq. 11)
+  LC_i  omega_ref,i = f'_op + K_f,i * P_des,i,   v_ref,i = V'_op,i + K_V,i * Q_des,i     (Eq. 2)
+        with f'_op = f_op + delta_f, V'_op,i = V_op,i + delta_v, P_des,i and Q_des,i on the
+        machine's own rating, K_f = the governor droop R and K_V = the AVR's reactive droop.
+The operating references f_op and V_op,i are calibrated once from the initial operating point so
+that it is an equilibrium of the closed loop (a commissioning step: it absorbs the stator losses
+and each generator's own terminal voltage).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    generators: tuple[str, ...]
+    s_ratio: np.ndarray          # S_i / S_base
+    weights: np.ndarray          # W_i = S_i / sum S
+    droop_f_pu: np.ndarray       # K_f,i (machine base)
+    droop_v_pu: np.ndarray       # K_V,i (machine base)
+    kp_f: float
+    ki_f: float
+    kp_v: float
+    ki_v: float
+    f_op_pu: float = 1.0         # PCC targets
+    v_pcc_op_pu: float = 1.0
+    # LC calibration: reference at zero command, per generator (machine base).
+    omega_ref0_pu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    v_ref0_pu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    p_des0_pu: np.ndarray = field(default_factory=lambda: np.zeros(0))  # system base
+    q_des0_pu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def scaled(self, kp: float = 1.0, ki: float = 1.0) -> ControlParams:
+        """The same controller with the PI gains multiplied (gain sweeps, paper Fig. 8-9)."""
+        return replace(self, kp_f=self.kp_f * kp, kp_v=self.kp_v * kp, ki_f=self.ki_f * ki, ki_v=self.ki_v * ki)
+
+    @property
+    def n_gen(self) -> int:
+        return len(self.generators)
+
+
+def control_params_from_case(case, u0: np.ndarray, outputs0: np.ndarray) -> ControlParams:
+    """Parameters from a case and its initial operating point (inputs u0, outputs y0)."""
+    ng = len(case.generators)
+    s = np.array([g.s_kva for g in case.generators]) / case.s_base_kva
+    p0, q0 = outputs0[2:2 + ng], outputs0[2 + ng:2 + 2 * ng]
+    w = s / s.sum()
+    return ControlParams(
+        generators=tuple(g.name for g in case.generators), s_ratio=s, weights=w,
+        droop_f_pu=np.array([g.governor.r_pu for g in case.generators]),
+        droop_v_pu=np.array([g.avr.kv_droop_pu for g in case.generators]),
+        kp_f=case.freq_pi.kp, ki_f=case.freq_pi.ki, kp_v=case.volt_pi.kp, ki_v=case.volt_pi.ki,
+        omega_ref0_pu=np.asarray(u0[:ng], float).copy(), v_ref0_pu=np.asarray(u0[ng:], float).copy(),
+        p_des0_pu=w * p0.sum(), q_des0_pu=w * q0.sum(),
+    )
+
+
+@dataclass(frozen=True)
+class Command:
+    """What the MGC sends to one LC for sample k."""
+
+    sample_index: int
+    generator: str
+    p_des_pu: float   # system base
+    q_des_pu: float
+    delta_f_pu: float
+    delta_v_pu: float
+
+
+class MicrogridController:
+    """The MGC: discrete PI on the PCC errors and dispatch by rating, one update per sample."""
+
+    def __init__(self, params: ControlParams, h_s: float):
+        if not h_s > 0:
+            raise ValueError(f"h_s must be > 0, got {h_s!r}")
+        self.params, self.h_s = params, float(h_s)
+        self.int_f = 0.0
+        self.int_v = 0.0
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array([self.int_f, self.int_v])
+
+    @state.setter
+    def state(self, value) -> None:
+        self.int_f, self.int_v = (float(v) for v in value)
+
+    def step(self, k: int, f_pcc_pu: float, v_pcc_pu: float, p_pu, q_pu) -> list[Command]:
+        """One sample: update the integrators with sample k and return one command per generator."""
+        p = self.params
+        e_f = p.f_op_pu - f_pcc_pu
+        e_v = p.v_pcc_op_pu - v_pcc_pu
+        self.int_f += p.ki_f * self.h_s * e_f
+        self.int_v += p.ki_v * self.h_s * e_v
+        delta_f = self.int_f + p.kp_f * e_f
+        delta_v = self.int_v + p.kp_v * e_v
+        p_tot, q_tot = float(np.sum(p_pu)), float(np.sum(q_pu))
+        return [Command(k, name, p.weights[i] * p_tot, p.weights[i] * q_tot, delta_f, delta_v)
+                for i, name in enumerate(p.generators)]
+
+
+class LocalController:
+    """An LC: the MGC's command to governor and AVR references by droop (paper Eq. 2)."""
+
+    def __init__(self, params: ControlParams, generator: str, command_timeout_s: float = float("inf")):
+        if generator not in params.generators:
+            raise ValueError(f"generator {generator!r} is not one of {params.generators}")
+        self.params, self.generator = params, generator
+        self.i = params.generators.index(generator)
+        self.command_timeout_s = command_timeout_s
+        self.references = (float(params.omega_ref0_pu[self.i]), float(params.v_ref0_pu[self.i]))
+        self.last_command_time_s: float | None = None
+        self.fallback = False
+
+    def apply(self, cmd: Command, t_s: float) -> tuple[float, float]:
+        """References (omega_ref, v_ref) in p.u. after command ``cmd`` takes effect at ``t_s``."""
+        p, i = self.params, self.i
+        dp_machine = (cmd.p_des_pu - p.p_des0_pu[i]) / p.s_ratio[i]
+        dq_machine = (cmd.q_des_pu - p.q_des0_pu[i]) / p.s_ratio[i]
+        omega_ref = p.omega_ref0_pu[i] + cmd.delta_f_pu + p.droop_f_pu[i] * dp_machine
+        v_ref = p.v_ref0_pu[i] + cmd.delta_v_pu + p.droop_v_pu[i] * dq_machine
+        self.references = (float(omega_ref), float(v_ref))
+        self.last_command_time_s = t_s
+        self.fallback = False
+        return self.references
+
+    def check_timeout(self, t_s: float) -> bool:
+        """Fallback when commands stop: hold the last references (governor droop and AVR still act
+        locally). Returns True when the LC is in fallback."""
+        since = self.last_command_time_s if self.last_command_time_s is not None else 0.0
+        if t_s - since > self.command_timeout_s:
+            self.fallback = True
+        return self.fallback
+
+
+def references_from_commands(lcs: list[LocalController], cmds: list[Command], t_s: float) -> np.ndarray:
+    """Plant input vector u = [omega_ref of each generator, v_ref of each generator]."""
+    refs = [lc.apply(c, t_s) for lc, c in zip(lcs, cmds, strict=True)]
+    return np.array([r[0] for r in refs] + [r[1] for r in refs])
+
+
+def discrete_state_space(params: ControlParams, h_s: float):
+    """(Ac, Bc, Cc, Dc) of MGC + LCs as a discrete LTI map from the sampled output deviations
+    y = [f_pcc, v_pcc, P_1.., Q_1..] to input deviations u = [omega_ref.., v_ref..]:
+    xi[k+1] = Ac xi[k] + Bc y[k],  u[k] = Cc xi[k] + Dc y[k], with xi the MGC's integrators as they
+    stand before sample k. Obtained by probing the code above (it is affine), so it is exact."""
+    ng = params.n_gen
+    ny, nu = 2 + 2 * ng, 2 * ng
+    y_op = np.zeros(ny)  # any point will do: the map is affine
+
+    def run(xi, dy):
+        mgc = MicrogridController(params, h_s)
+        mgc.state = xi
+        y = y_op + dy
+        cmds = mgc.step(0, y[0], y[1], y[2:2 + ng], y[2 + ng:])
+        lcs = [LocalController(params, g) for g in params.generators]
+        u = references_from_commands(lcs, cmds, 0.0)
+        return mgc.state, u
+
+    xi0, u0 = run(np.zeros(2), np.zeros(ny))
+    Ac, Cc = np.zeros((2, 2)), np.zeros((nu, 2))
+    Bc, Dc = np.zeros((2, ny)), np.zeros((nu, ny))
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = 1.0
+        xi1, u1 = run(e, np.zeros(ny))
+        Ac[:, j], Cc[:, j] = xi1 - xi0, u1 - u0
+    for j in range(ny):
+        e = np.zeros(ny)
+        e[j] = 1.0
+        xi1, u1 = run(np.zeros(2), e)
+        Bc[:, j], Dc[:, j] = xi1 - xi0, u1 - u0
+    return Ac, Bc, Cc, Dc
