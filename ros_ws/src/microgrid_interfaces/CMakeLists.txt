@@ -13,7 +13,7 @@ find_package(rosidl_default_generators REQUIRED)
 
 # ROS 2 wheels from PyPI were built in a manylinux container: some of their exported
 # CMake targets (the rosidl_generator_py exports of every message package) list include
-# directories under /opt/python/cp311-cp311/... that do not exist on this machine, and
+# directories of their build image (.../cp311-cp311/include/python3.11) that do not exist here, and
 # CMake refuses to generate with "includes non-existent path". At the end of this
 # directory (after rosidl_generate_interfaces has found all dependencies), drop every
 # non-existent include directory from the imported targets. On a regular ROS install
