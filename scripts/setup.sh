@@ -136,6 +136,7 @@ req_hash="$(hash_files requirements.txt)-v$SETUP_LOGIC_VERSION"
 if stamp_ok requirements "$req_hash"; then
   say "up to date (stamp matches requirements.txt)"
 else
+  rm -f "$STAMPS/requirements"   # a failed attempt must not leave an old stamp behind
   say "pip install -r requirements.txt (ROS 2 wheels ~150 MB; about a minute with a cold pip cache)"
   t=$SECONDS
   run pip-install "$PY" -m pip install --require-virtualenv -r "$ROOT/requirements.txt" \
@@ -155,6 +156,7 @@ if [[ "$WITH_ANDES" == 0 ]]; then
 elif stamp_ok andes "$andes_hash"; then
   say "up to date (stamp matches requirements-andes.txt)"
 else
+  rm -f "$STAMPS/andes"
   say "pip install -r requirements-andes.txt (~35 packages, ~20 s with a cold pip cache)"
   t=$SECONDS
   run pip-install-andes "$PY" -m pip install --require-virtualenv -r "$ROOT/requirements-andes.txt" \
@@ -174,6 +176,7 @@ if stamp_ok interfaces "$iface_hash" \
   say "up to date (stamp matches the interface sources)"
 else
   t=$SECONDS
+  rm -f "$STAMPS/interfaces"
   rm -rf "$IFACE_BUILD"   # fresh configure: never reuse a cache made for another venv
   export CMAKE_PREFIX_PATH="$VENV"
   # The ament/rosidl CMake code calls `python3` and the rosidl generators: use the venv's.
@@ -219,6 +222,7 @@ if stamp_ok packages "$pkg_hash" && "$PY" -c "$import_check" >/dev/null 2>&1; th
   say "up to date (stamp matches the packages' setup files)"
 else
   t=$SECONDS
+  rm -f "$STAMPS/packages"
   for p in "${PYPKGS[@]}"; do
     say "pip install --no-deps -e ros_ws/src/$p"
     run "pip-editable-$p" "$PY" -m pip install --require-virtualenv --no-deps --no-build-isolation \
