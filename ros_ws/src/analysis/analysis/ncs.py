@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -361,7 +361,8 @@ class NcsEvaluator:
     C : output matrix (p × n) of the sampled measurement y_k = C x(kh); default the identity.
     K : static feedback u_k = −K y_k (m × p). Give either K or `controller`.
     controller : (Ac, Bc, Cc, Dc) of a discrete controller ξ_{k+1} = Ac ξ_k + Bc y_k,
-        u_k = Cc ξ_k + Dc y_k (Ac may be 0 × 0).
+        u_k = Cc ξ_k + Dc y_k (Ac may be 0 × 0), or a callable h_s ↦ (Ac, Bc, Cc, Dc) for a controller
+        whose discretisation depends on the reporting period (e.g. a PI integrator I += K_I·h·e).
     method : "auto" (modal fast path when possible), "modal" (insist; ValueError if impossible) or
         "expm" (the straightforward per-point implementation: scipy expm + eigvals each point).
     cond_limit : largest eigenvector-matrix condition number accepted for the modal path.
@@ -387,7 +388,7 @@ class NcsEvaluator:
         B,
         C=None,
         K=None,
-        controller: Sequence | None = None,
+        controller: Sequence | Callable | None = None,
         *,
         method: str = "auto",
         cond_limit: float = 1e6,
@@ -404,24 +405,22 @@ class NcsEvaluator:
         p = self.C.shape[0]
         if (K is None) == (controller is None):
             raise ValueError("give exactly one of K (static feedback) or controller=(Ac, Bc, Cc, Dc)")
+        self._ctrl_cache: dict[float, tuple] = {}
+        self._ctrl_fun = None
         if K is not None:
             self.K = _as_matrix("K", K, (m, p))
             self.controller = None
-            self._Kx = -self.K @ self.C
-            self._Kxi = np.zeros((m, 0))
-            self._Ac = np.zeros((0, 0))
-            self._BcC = np.zeros((0, n))
+            self._ctrl_fixed = (-self.K @ self.C, np.zeros((m, 0)), np.zeros((0, 0)), np.zeros((0, n)))
         else:
-            if len(controller) != 4:
-                raise ValueError("controller must be (Ac, Bc, Cc, Dc)")
-            _, Ac, Bc, Cc, Dc = _check_controller(self.C, *controller, n, m)
             self.K = None
-            self.controller = (Ac, Bc, Cc, Dc)
-            self._Kx = Dc @ self.C
-            self._Kxi = Cc
-            self._Ac = Ac
-            self._BcC = Bc @ self.C
-        self.n, self.m, self.q = n, m, self._Ac.shape[0]
+            self.controller = controller
+            if callable(controller):
+                self._ctrl_fun = controller
+                self._ctrl_fixed = None
+            else:
+                self._ctrl_fixed = self._controller_blocks(controller)
+        self.n, self.m = n, m
+        self.q = self._ctrl_fixed[2].shape[0] if self._ctrl_fixed is not None else None  # controller states
         self.cond_limit = float(cond_limit)
         self.threads = max(1, int(threads if threads is not None else (os.cpu_count() or 1)))
         self._pool: ThreadPoolExecutor | None = None
@@ -440,8 +439,6 @@ class NcsEvaluator:
             self.method = "modal"
             self.method_reason = f"real modal form of A, eigenvector condition number {modal.cond:.3g}"
             self._Bt = modal.Tinv @ B
-            self._Kxt = self._Kx @ modal.T
-            self._BcCt = self._BcC @ modal.T
             return
         reason = (
             f"A is defective or its eigenvector matrix is ill conditioned (cond {modal.cond:.3g} > "
@@ -454,6 +451,35 @@ class NcsEvaluator:
         if not _quiet:
             warnings.warn("NcsEvaluator: " + reason, ModalFallbackWarning, stacklevel=2)
 
+    # -- controller ------------------------------------------------------------------------------
+
+    def _controller_blocks(self, controller) -> tuple:
+        """(Kx, Kxi, Ac, BcC) with u_k = Kx x_k + Kxi ξ_k, ξ_{k+1} = Ac ξ_k + BcC x_k."""
+        if len(controller) != 4:
+            raise ValueError("controller must be (Ac, Bc, Cc, Dc)")
+        _, Ac, Bc, Cc, Dc = _check_controller(self.C, *controller, self.A.shape[0], self.B.shape[1])
+        return Dc @ self.C, Cc, Ac, Bc @ self.C
+
+    def _ctrl(self, h: float, modal: bool) -> tuple:
+        """Controller blocks at h, in modal coordinates (x = T x̃) when `modal`."""
+        key = (h, modal)
+        hit = self._ctrl_cache.get(key)
+        if hit is not None:
+            return hit
+        if self._ctrl_fixed is not None:
+            blocks = self._ctrl_fixed
+        else:
+            blocks = self._controller_blocks(self._ctrl_fun(h))
+            if self.q is None:
+                self.q = blocks[2].shape[0]
+        if modal:
+            Kx, Kxi, Ac, BcC = blocks
+            blocks = (Kx @ self._modal.T, Kxi, Ac, BcC @ self._modal.T)
+        if len(self._ctrl_cache) > 64:
+            self._ctrl_cache.clear()
+        self._ctrl_cache[key] = blocks
+        return blocks
+
     # -- construction helpers ------------------------------------------------------------------
 
     def with_gain(self, multiplier: float) -> NcsEvaluator:
@@ -465,8 +491,17 @@ class NcsEvaluator:
                   _modal=self._modal, _quiet=True)
         if self.K is not None:
             return NcsEvaluator(self.A, self.B, self.C, K=g * self.K, **kw)
+        if self._ctrl_fun is not None:
+            fun = self._ctrl_fun
+
+            def scaled(h_s):
+                Ac, Bc, Cc, Dc = fun(h_s)
+                return Ac, Bc, g * np.asarray(Cc, dtype=float), g * np.asarray(Dc, dtype=float)
+
+            return NcsEvaluator(self.A, self.B, self.C, controller=scaled, **kw)
         Ac, Bc, Cc, Dc = self.controller
-        return NcsEvaluator(self.A, self.B, self.C, controller=(Ac, Bc, g * Cc, g * Dc), **kw)
+        return NcsEvaluator(self.A, self.B, self.C, controller=(Ac, Bc, g * np.asarray(Cc, dtype=float),
+                                                                 g * np.asarray(Dc, dtype=float)), **kw)
 
     @property
     def fast(self) -> bool:
@@ -481,7 +516,7 @@ class NcsEvaluator:
             mats = []
             for tp in tau_p:
                 Phi, G0, G1 = _gammas_expm(self.A, self.B, h, float(tp))
-                mats.append(_assemble(Phi, G0, G1, self._Kx, self._Kxi, self._Ac, self._BcC, d))
+                mats.append(_assemble(Phi, G0, G1, *self._ctrl(h, False), d))
             return np.array(mats)
         md = self._modal
         lam = md.lam_row[None, :]
@@ -490,7 +525,7 @@ class NcsEvaluator:
         Phi = md.dense(np.exp(md.lam_row * h))
         G0 = md.apply(_int_exp(lam, t0), self._Bt)  # ∫_0^{h−τ′}
         G1 = md.apply(np.exp(lam * t0) * _int_exp(lam, tp), self._Bt)  # e^{A(h−τ′)} ∫_0^{τ′}
-        return _assemble(Phi, G0, G1, self._Kxt, self._Kxi, self._Ac, self._BcCt, d)
+        return _assemble(Phi, G0, G1, *self._ctrl(h, True), d)
 
     def transition_matrix(self, h_s: float, tau_s: float) -> np.ndarray:
         """The lifted transition matrix at (h, τ) in the evaluator's coordinates (modal or original).
