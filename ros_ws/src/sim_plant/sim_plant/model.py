@@ -4,8 +4,13 @@ States x (per generator, 11): rotor angle delta (rad), speed omega (p.u.), trans
 AVR measurement vm, regulator output vr, rate-feedback state rf, field voltage efd, governor
 states tg1..tg3; then the PCC frequency-measurement block (washout state xf, output wf).
 Algebraic y: Vr, Vi of every bus (system base). Inputs u: omega_ref of each governor, then v_ref of
-each AVR. The network frame rotates at nominal frequency. Machines are on their own rating;
-network quantities on the system base.
+each AVR. Machines are on their own rating; network quantities on the system base.
+
+Reference frame: the phasors and rotor angles are measured in a frame rotating at
+``frame_speed`` (p.u.; 1.0 = nominal), whose angle against the nominal-frequency frame is
+``frame_angle``. The network is algebraic, so the choice changes no physics; the simulator moves the
+frame with the machines so that angles stay bounded and the Newton Jacobian stays valid while the
+frequency is off-nominal. Linearisation uses the nominal frame.
 
 All arithmetic is real, on arrays shaped (n,) or (n, K), so the model can be differentiated by
 complex step in one vectorised call (see ``jacobian.py``).
@@ -77,7 +82,9 @@ class PlantModel:
         self.gen_inc = np.zeros((nb, ng))
         self.gen_inc[self.gen_bus, np.arange(ng)] = 1.0
         self.theta0 = 0.0      # PCC angle at initialisation (frequency block reference)
-        self.theta_ref = 0.0   # unwrapping reference for the PCC angle, moved by the integrator
+        self.theta_ref = 0.0   # unwrapping reference for the PCC angle (frame coordinates)
+        self.frame_speed = 1.0  # p.u.
+        self.frame_angle = 0.0  # rad, frame angle against the nominal-frequency frame
         self._param_cache: dict = {}
         self._u_dummy = np.ones(self.nu)  # g does not depend on u
         for name in GEN_STATES:
@@ -174,6 +181,7 @@ class PlantModel:
         return sd, cd, vd, vq, i_d, i_q, vr, vi
 
     def pcc_angle(self, y):
+        """PCC voltage angle in the frame (unwrapped around ``theta_ref``)."""
         vr, vi = y[self.pcc], y[self.nb + self.pcc]
         cr, sr = np.cos(self.theta_ref), np.sin(self.theta_ref)
         return self.theta_ref + np.arctan((-vr * sr + vi * cr) / (vr * cr + vi * sr))
@@ -195,7 +203,7 @@ class PlantModel:
         dx = np.empty(x.shape, dtype=np.result_type(x, y, u))
         # Swing and two-axis flux dynamics.
         dw = omega - 1.0
-        dx[self.i_delta] = self.omega_b * dw
+        dx[self.i_delta] = self.omega_b * (omega - self.frame_speed)
         lead = tg2 + P["t3_tc"] * tg1
         pm = tg3 + P["t4_t5"] * lead
         dx[self.i_omega] = (pm - te - P["d"] * dw) / P["two_h"]
@@ -219,7 +227,9 @@ class PlantModel:
         dx[self.i_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
         dx[self.i_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]
         # PCC frequency measurement: washout of the bus angle, then a lag (PSAT/ANDES BusFreq).
-        w = (self.pcc_angle(y) - self.theta0) / (self.omega_b * self.fm_tf) + x[self.idx_xf]
+        # The block sees the absolute angle (against the nominal frame), whatever frame we use.
+        theta = self.pcc_angle(y) + self.frame_angle
+        w = (theta - self.theta0) / (self.omega_b * self.fm_tf) + x[self.idx_xf]
         dx[self.idx_xf] = -w / self.fm_tf
         dx[self.idx_wf] = (1.0 + w - x[self.idx_wf]) / self.fm_tw
         # Network: current balance at every bus (generator injection - load current - Y V = 0).
@@ -293,6 +303,7 @@ class PlantModel:
                 raise CaseError(f"generators[{bad[0]}]", f"{g.name}: initial {name} {val[bad[0]]:.4f} p.u. is "
                                 f"outside its limits [{lo[bad[0]]}, {hi[bad[0]]}]")
         self.theta0 = self.theta_ref = float(np.angle(pf.v[self.pcc]))
+        self.frame_speed, self.frame_angle = 1.0, 0.0
         x[self.idx_xf], x[self.idx_wf] = 0.0, 1.0
         return Operating(x, y, np.concatenate([w_ref, v_ref]))
 

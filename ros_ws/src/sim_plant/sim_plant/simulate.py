@@ -26,13 +26,18 @@ V_MAX_PU = 3.0
 
 @dataclass
 class PlantState:
+    """Everything needed to continue a run: time, states, network solution and the frame."""
+
     t_s: float
     x: np.ndarray
     y: np.ndarray
     theta_ref: float
+    frame_angle: float = 0.0
+    frame_speed: float = 1.0
 
     def copy(self) -> PlantState:
-        return PlantState(self.t_s, self.x.copy(), self.y.copy(), self.theta_ref)
+        return PlantState(self.t_s, self.x.copy(), self.y.copy(), self.theta_ref, self.frame_angle,
+                          self.frame_speed)
 
 
 @dataclass
@@ -65,7 +70,8 @@ class Simulator:
         self.dt_s, self.dt_min_s, self.tol = dt_s, dt_min_s, tol
         op = model.initialise() if op is None else op
         self.u0 = op.u.copy()
-        self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref)
+        self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref, model.frame_angle,
+                                model.frame_speed)
         self.stats = SolverStats()
         self._lu = None
         self._lu_dt = None
@@ -117,7 +123,7 @@ class Simulator:
     def solve_network(self) -> None:
         """Solve g(x, y) = 0 for y at the current x (after events or at start)."""
         m, s = self.model, self.state
-        m.theta_ref = s.theta_ref
+        m.theta_ref, m.frame_angle, m.frame_speed = s.theta_ref, s.frame_angle, s.frame_speed
         y = s.y.copy()
         for _ in range(30):
             r = m.g(s.x, y)
@@ -153,10 +159,16 @@ class Simulator:
         m, s = self.model, self.state
         nx = m.nx
         m.theta_ref = s.theta_ref
+        # Move the frame with the machines (inertia-weighted mean speed), held over the step.
+        speed = float(np.dot(m.H * m.s_ratio, s.x[m.i_omega]) / np.dot(m.H, m.s_ratio))
+        m.frame_speed, m.frame_angle = speed, s.frame_angle
         if self._f0 is not None and np.array_equal(self._f0[0], u):
-            f0 = self._f0[1]
+            f0 = self._f0[1].copy()
+            f0[m.i_delta] += m.omega_b * (self._f0[2] - speed)  # same point, new frame speed
         else:
             f0 = m.f(s.x, s.y, u)
+        phi_next = s.frame_angle + m.omega_b * (speed - 1.0) * h
+        m.frame_angle = phi_next
 
         def res(z):
             f, g = m.fg(z[:nx], z[nx:], u)
@@ -183,7 +195,8 @@ class Simulator:
                     if it > 3:
                         self._lu = None  # slow convergence: the Jacobian is stale (angles rotate)
                     self._prev = (np.concatenate([s.x, s.y]), h)
-                    self._f0 = (u.copy(), f)
+                    self._f0 = (u.copy(), f, speed)
+                    s.frame_angle, s.frame_speed = phi_next, speed
                     self._accept(zz, h)
                     return True
                 zz -= lu_solve(self._lu, r)
