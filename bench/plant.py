@@ -69,7 +69,8 @@ def main() -> None:
     wall_event = best_of(3, lambda: run_fixed_inputs(case, t_sim, 5.0))
     sim = run_fixed_inputs(case, t_sim, 5.0)
     print(f"plant, fixed inputs, {t_sim:.0f} s simulated, dt = {sim.dt_s} s "
-          f"({sim.stats.steps} steps, {sim.stats.newton_iterations} Newton iterations, {sim.stats.jacobians} Jacobians)")
+          f"({sim.stats.steps} steps, {sim.stats.newton_iterations} Newton iterations, "
+          f"{sim.stats.jacobians} Jacobians)")
     print(f"  steady operating point : {wall_steady:.3f} s wall -> real-time factor {t_sim / wall_steady:7.1f}x "
           f"(target >= 100x: ratio to target {t_sim / wall_steady / 100:.2f})")
     print(f"  load pick-up at 5 s    : {wall_event:.3f} s wall -> real-time factor {t_sim / wall_event:7.1f}x "

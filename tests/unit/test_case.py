@@ -1,6 +1,7 @@
 """Case files: the built-in case is traceable to the DSS data; bad files give clear errors."""
 
 import copy
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -8,7 +9,6 @@ import yaml
 from sim_plant.case import builtin_cases, load_case, parse_case
 from sim_plant.errors import CaseError
 from sim_plant.feeder_dss import line_b1_us, line_z1_ohm, parse_linecodes
-from importlib import resources
 
 
 def raw_case() -> dict:
@@ -48,8 +48,9 @@ def test_every_line_impedance_is_traceable_to_the_dss_file():
 
 
 def test_loads_are_traceable_to_the_dss_file():
-    from sim_plant.feeder_dss import dss_text
     import re
+
+    from sim_plant.feeder_dss import dss_text
 
     dss = {}
     for m in re.finditer(r"New Load\.(\w+).*?Model=(\d).*?kW=([\d.]+)\s+kvar=([\d.]+)", dss_text()):

@@ -129,7 +129,7 @@ def test_linear_and_nonlinear_step_responses_agree(model, lin, input_name, prima
         y_lin.append(lin.C @ x + lin.D @ du)
     y_lin = np.array(y_lin)
     peak = np.max(np.abs(y_lin), axis=0)
-    rel = dict(zip(lin.output_names, np.max(np.abs(y_nl - y_lin), axis=0) / peak))
+    rel = dict(zip(lin.output_names, np.max(np.abs(y_nl - y_lin), axis=0) / peak, strict=True))
     assert max(rel[name] for name in primary) < 0.02, rel
     assert max(v for k, v in rel.items() if k not in primary and k not in ("v_pcc", "f_pcc")) < 0.08, rel
 

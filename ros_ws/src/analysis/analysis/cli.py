@@ -14,6 +14,7 @@ import sys
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = [
     "analysis.commands.plant",
+    "analysis.commands.region",
 ]
 
 

@@ -90,6 +90,12 @@ class MicrogridController:
         self.int_f = 0.0
         self.int_v = 0.0
 
+    def set_period(self, h_s: float) -> None:
+        """A new reporting period (the integrators keep their values)."""
+        if not h_s > 0:
+            raise ValueError(f"h_s must be > 0, got {h_s!r}")
+        self.h_s = float(h_s)
+
     @property
     def state(self) -> np.ndarray:
         return np.array([self.int_f, self.int_v])

@@ -462,7 +462,8 @@ def load_case(name_or_path: str | Path = "ieee13_microgrid") -> Case:
         return parse_case(yaml.safe_load(res.read_text()), source=f"builtin:{text_path}")
     path = Path(name_or_path)
     if not path.exists():
-        raise CaseError("case", f"no built-in case or file named {text_path!r} (built-in: {', '.join(builtin_cases())})")
+        raise CaseError("case", f"no built-in case or file named {text_path!r} "
+                        f"(built-in: {', '.join(builtin_cases())})")
     raw = path.read_text()
     try:
         if path.suffix == ".toml":

@@ -222,7 +222,8 @@ class PlantModel:
         # Turbine governor (PSAT type I): droop, output limits, servo, transient gain, lag.
         p_in = (w_ref - omega) * P["inv_r"]
         rp = np.real(p_in)
-        p_in = np.where(rp > P["p_max"], P["p_max"] + 0.0 * p_in, np.where(rp < P["p_min"], P["p_min"] + 0.0 * p_in, p_in))
+        p_in = np.where(rp > P["p_max"], P["p_max"] + 0.0 * p_in,
+                        np.where(rp < P["p_min"], P["p_min"] + 0.0 * p_in, p_in))
         dx[self.i_tg1] = (p_in - tg1) / P["ts"]
         dx[self.i_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
         dx[self.i_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]

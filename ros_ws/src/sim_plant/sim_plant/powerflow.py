@@ -138,19 +138,17 @@ def solve_power_flow(case: Case, topology: Topology | None = None, tol: float = 
     total_q = (loads.q_pu * on).sum() - sum(c.q_kvar for c in case.capacitors) / case.s_base_kva
     z = np.concatenate([np.ones(n), np.zeros(n - 1), [total_p / s_gen.sum(), max(total_q, 0.0) / s_gen.sum()]])
     err = np.inf
-    for it in range(1, max_iter + 1):
+    it = 0
+    while it < max_iter:
+        it += 1
         F = mismatch(z)
         err = float(np.max(np.abs(F)))
         if err < tol:
             break
-        J = complex_step_jacobian(mismatch, z)
-        step = np.linalg.solve(J, F)
-        z = z - step
+        z = z - np.linalg.solve(complex_step_jacobian(mismatch, z), F)
         if not np.all(np.isfinite(z)):
             break
-        # (the closed switch 671-692, 1e-4 ohm, leaves a rounding floor of ~1e-11 p.u. in the mismatch)
-    else:
-        it = max_iter
+    # (the closed switch 671-692, 1e-4 ohm, leaves a rounding floor of ~1e-11 p.u. in the mismatch)
     if not err < tol:
         raise CaseError("powerflow", f"did not converge (max mismatch {err:.3e} p.u. after {it} iterations); "
                         f"loads on: {[k for k, v in topo.loads_on.items() if v]}")

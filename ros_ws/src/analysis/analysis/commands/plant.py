@@ -94,15 +94,18 @@ def cmd_powerflow(args) -> int:
         print()
         return 0
     print(f"power flow {case.name}: converged in {d['iterations']} iterations "
-          f"(max mismatch {d['max_mismatch_pu']:.1e} p.u.); switchable loads on: {', '.join(d['switchable_loads_on']) or 'none'}")
+          f"(max mismatch {d['max_mismatch_pu']:.1e} p.u.); "
+          f"switchable loads on: {', '.join(d['switchable_loads_on']) or 'none'}")
     print("  bus      |V| p.u.   angle deg")
     for b in d["buses"]:
         print(f"  {b['name']:<8} {b['v_pu']:9.5f}  {b['angle_deg']:9.4f}")
     print("  generator    P kW      Q kvar    P/S     Q/S")
     for g in d["generators"]:
-        print(f"  {g['name']} ({g['label']}) {g['p_kw']:8.1f}  {g['q_kvar']:8.1f}  {g['p_over_s']:.4f}  {g['q_over_s']:.4f}")
+        print(f"  {g['name']} ({g['label']}) {g['p_kw']:8.1f}  {g['q_kvar']:8.1f}  "
+              f"{g['p_over_s']:.4f}  {g['q_over_s']:.4f}")
     print(f"  total generation {d['total_generation_kw']:.1f} kW {d['total_generation_kvar']:.1f} kvar; "
-          f"load {d['total_load_kw']:.1f} kW {d['total_load_kvar']:.1f} kvar; capacitors {d['capacitors_kvar']:.1f} kvar; losses {d['losses_kw']:.2f} kW {d['losses_kvar']:.2f} kvar")
+          f"load {d['total_load_kw']:.1f} kW {d['total_load_kvar']:.1f} kvar; "
+          f"capacitors {d['capacitors_kvar']:.1f} kvar; losses {d['losses_kw']:.2f} kW {d['losses_kvar']:.2f} kvar")
     return 0
 
 
