@@ -520,7 +520,7 @@ def eigen_trajectories(
         order = np.lexsort((-ev.imag, -np.round(np.abs(ev), 12)))
         ev = ev[order]
         eigs[k, : min(n_eigs, ev.size)] = ev[:n_eigs]
-        rho[k] = np.abs(ev[0])
+        rho[k] = float(np.max(np.abs(ev)))
     crit = None
     cross = np.flatnonzero((rho[:-1] < 1.0) & (rho[1:] >= 1.0))
     if cross.size:
@@ -530,8 +530,6 @@ def eigen_trajectories(
             return float(np.max(np.abs(make_evaluator(g).eigvals(h_s, tau_s)))) - 1.0
 
         crit = float(brentq(f, mults[k], mults[k + 1], xtol=tol))
-    elif rho[0] >= 1.0:
-        crit = None
     return EigenTrajectories(float(h_s), float(tau_s), mults, eigs, rho, crit, model_name)
 
 
@@ -759,12 +757,11 @@ def write_eigen_trajectories(traj: EigenTrajectories, out_dir, plot: bool = True
         fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=130)
         th = np.linspace(0, 2 * np.pi, 400)
         ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8, label="unit circle")
-        for r in range(traj.eigenvalues.shape[1]):
-            lam = traj.eigenvalues[:, r]
-            sc = ax.scatter(lam.real, lam.imag, c=traj.multipliers, cmap="viridis", s=14, zorder=3)
-            ax.plot(lam.real, lam.imag, "-", color="grey", lw=0.6, zorder=2)
-            ax.scatter(lam.real, -lam.imag, c=traj.multipliers, cmap="viridis", s=6, marker=".", zorder=3,
-                       alpha=0.5)
+        lam = traj.eigenvalues.ravel()
+        g = np.repeat(traj.multipliers, traj.eigenvalues.shape[1])
+        sc = ax.scatter(lam.real, lam.imag, c=g, cmap="viridis", s=16, zorder=3, label="dominant eigenvalue(s)")
+        cplx = np.abs(lam.imag) > 1e-12
+        ax.scatter(lam.real[cplx], -lam.imag[cplx], c=g[cplx], cmap="viridis", s=16, zorder=3)
         fig.colorbar(sc, ax=ax, label="gain multiplier")
         ax.set_aspect("equal")
         lim = max(1.1, float(np.max(np.abs(traj.eigenvalues))) * 1.05)
@@ -774,11 +771,13 @@ def write_eigen_trajectories(traj: EigenTrajectories, out_dir, plot: bool = True
         ax.axvline(0, color="k", lw=0.3)
         ax.set_xlabel("Re λ")
         ax.set_ylabel("Im λ")
-        title = f"Dominant eigenvalues, h = {traj.h_s:g} s, τ = {1e3 * traj.tau_s:g} ms"
+        title = f"Dominant eigenvalues, h = {traj.h_s:.4g} s, τ = {1e3 * traj.tau_s:.1f} ms"
         if traj.model_name:
             title = f"{traj.model_name}: " + title
         if traj.critical_multiplier is not None:
             title += f"\nρ = 1 at gain × {traj.critical_multiplier:.4g}"
+        elif traj.rho[0] >= 1.0:
+            title += f"\nunstable already at gain × {traj.multipliers[0]:g}"
         ax.set_title(title, fontsize=9)
         fig.tight_layout()
         paths["png"] = out / "eigen_trajectories.png"

@@ -10,9 +10,6 @@ import warnings
 import numpy as np
 import pytest
 import scipy.linalg
-from scipy.integrate import solve_ivp
-from scipy.optimize import linear_sum_assignment
-
 from analysis.ncs import (
     ModalFallbackWarning,
     NcsEvaluator,
@@ -24,6 +21,8 @@ from analysis.ncs import (
     transition_matrix_static,
     van_loan,
 )
+from scipy.integrate import solve_ivp
+from scipy.optimize import linear_sum_assignment
 
 # ----------------------------------------------------------------------------------------------
 # independent references
@@ -376,7 +375,7 @@ def straightforward_rho(A, B, K, h, tau):
 
 def test_fast_evaluator_matches_straightforward_on_a_grid():
     rng = np.random.default_rng(99)
-    for trial in range(6):
+    for _ in range(6):
         A, B, K = random_system(rng, n=int(rng.integers(4, 11)), m=int(rng.integers(1, 4)))
         ev = NcsEvaluator(A, B, K=K)
         assert ev.method == "modal", ev.method_reason
