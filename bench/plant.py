@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
 from sim_plant.case import load_case
 from sim_plant.linearize import linearize, reference_transform
 from sim_plant.model import PlantModel

@@ -6,6 +6,7 @@ from importlib import resources
 import numpy as np
 import pytest
 import yaml
+
 from sim_plant.case import builtin_cases, load_case, parse_case
 from sim_plant.errors import CaseError
 from sim_plant.feeder_dss import line_b1_us, line_z1_ohm, parse_linecodes

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from scipy.linalg import expm
+
 from sim_plant.case import load_case
 from sim_plant.errors import SimulationDiverged
 from sim_plant.linearize import linearize, reference_transform

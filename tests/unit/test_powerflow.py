@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from sim_plant.case import load_case
 from sim_plant.powerflow import solve_power_flow, topology_with
 

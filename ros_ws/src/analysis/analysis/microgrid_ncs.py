@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from controllers.control_law import ControlParams, control_params_from_case, discrete_state_space
 from sim_plant.case import load_case
 from sim_plant.linearize import LinearModel, linearize

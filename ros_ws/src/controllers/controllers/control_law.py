@@ -129,6 +129,7 @@ class LocalController:
         self.command_timeout_s = command_timeout_s
         self.references = (float(params.omega_ref0_pu[self.i]), float(params.v_ref0_pu[self.i]))
         self.last_command_time_s: float | None = None
+        self.last_sample_index = -1
         self.fallback = False
 
     def apply(self, cmd: Command, t_s: float) -> tuple[float, float]:
@@ -140,6 +141,7 @@ class LocalController:
         v_ref = p.v_ref0_pu[i] + cmd.delta_v_pu + p.droop_v_pu[i] * dq_machine
         self.references = (float(omega_ref), float(v_ref))
         self.last_command_time_s = t_s
+        self.last_sample_index = cmd.sample_index
         self.fallback = False
         return self.references
 

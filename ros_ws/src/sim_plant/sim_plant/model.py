@@ -85,6 +85,7 @@ class PlantModel:
         self.theta_ref = 0.0   # unwrapping reference for the PCC angle (frame coordinates)
         self.frame_speed = 1.0  # p.u.
         self.frame_angle = 0.0  # rad, frame angle against the nominal-frequency frame
+        self.vr_held: np.ndarray | None = None  # AVR limiter state frozen by the integrator
         self._param_cache: dict = {}
         self._u_dummy = np.ones(self.nu)  # g does not depend on u
         for name in GEN_STATES:
@@ -213,9 +214,13 @@ class PlantModel:
         dx[self.i_vm] = (np.sqrt(vr * vr + vi * vi) + P["kv"] * qe - vm) / P["tr"]
         fb = P["kf_tf"] * efd
         d_vr = (P["ka"] * (v_ref - vm - (fb - rf)) - vr_) / P["ta"]
-        # Non-windup limiter: the regulator state stops at its limits.
-        rv, rd = np.real(vr_), np.real(d_vr)
-        held = ((rv >= P["vr_max"]) & (rd > 0)) | ((rv <= P["vr_min"]) & (rd < 0))
+        # Non-windup limiter: the regulator state stops at its limits. The integrator freezes which
+        # limits are active over a step (``vr_held``) so that Newton sees a smooth system.
+        if self.vr_held is None:
+            rv, rd = np.real(vr_), np.real(d_vr)
+            held = ((rv >= P["vr_max"]) & (rd > 0)) | ((rv <= P["vr_min"]) & (rd < 0))
+        else:
+            held = self.vr_held if nd == 1 else self.vr_held[:, None]
         dx[self.i_vr] = np.where(held, 0.0, d_vr)
         dx[self.i_rf] = (fb - rf) / P["tf"]
         dx[self.i_efd] = (vr_ - (P["ke"] + P["ae"] * np.exp(P["be"] * efd)) * efd) / P["te"]

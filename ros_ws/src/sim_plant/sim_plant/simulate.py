@@ -80,6 +80,10 @@ class Simulator:
         self.solve_network()
 
     # --- public API -----------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.state.t_s
+
     def apply_event(self, name: str) -> None:
         """Apply a named case event at the current time; states are continuous, the network jumps."""
         self.model.apply_event(name)
@@ -162,11 +166,16 @@ class Simulator:
         # Move the frame with the machines (inertia-weighted mean speed), held over the step.
         speed = float(np.dot(m.H * m.s_ratio, s.x[m.i_omega]) / np.dot(m.H, m.s_ratio))
         m.frame_speed, m.frame_angle = speed, s.frame_angle
+        m.vr_held = None
         if self._f0 is not None and np.array_equal(self._f0[0], u):
             f0 = self._f0[1].copy()
             f0[m.i_delta] += m.omega_b * (self._f0[2] - speed)  # same point, new frame speed
         else:
             f0 = m.f(s.x, s.y, u)
+        # Limiter status at the start of the step, held over it (re-decided at the next step).
+        vr = s.x[m.i_vr]
+        m.vr_held = ((vr >= m.vr_max) & (f0[m.i_vr] >= 0)) | ((vr <= m.vr_min) & (f0[m.i_vr] <= 0))
+        f0[m.i_vr] = np.where(m.vr_held, 0.0, f0[m.i_vr])
         phi_next = s.frame_angle + m.omega_b * (speed - 1.0) * h
         m.frame_angle = phi_next
 
@@ -208,6 +217,13 @@ class Simulator:
     def _accept(self, z: np.ndarray, h: float) -> None:
         m, s = self.model, self.state
         x, y = z[: m.nx], z[m.nx:]
+        # A regulator that crossed its limit during the step stops at the limit.
+        vr = x[m.i_vr]
+        clipped = np.clip(vr, m.vr_min, m.vr_max)
+        if np.any((clipped >= m.vr_max) | (clipped <= m.vr_min)):
+            x[m.i_vr] = clipped
+            self._f0 = None  # the limiter status may change: re-evaluate f at the next step
+        m.vr_held = None
         s.x, s.y = x, y
         s.theta_ref = float(np.real(m.pcc_angle(y)))
         m.theta_ref = s.theta_ref
