@@ -538,31 +538,56 @@ class NcsEvaluator:
 
     # -- eigenvalues -----------------------------------------------------------------------------
 
-    def eigvals_row(self, h_s: float, tau_values) -> list[np.ndarray]:
-        """All eigenvalues for one h and several absolute τ (list, one array per τ)."""
+    def _split_many(self, h: float, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised split_delay: (d, τ′) per τ."""
+        if not np.all(np.isfinite(taus)) or np.any(taus < 0):
+            bad = taus[~(np.isfinite(taus) & (taus >= 0))][0]
+            raise ValueError(f"delay tau must be finite and >= 0 s (got {bad!r})")
+        d = np.where(taus <= h, 1, np.ceil(taus / h)).astype(int)
+        tp = taus - (d - 1) * h
+        over = tp > h  # rounding in ceil
+        d[over] += 1
+        tp = np.where(over, taus - (d - 1) * h, tp)
+        return d, np.clip(tp, 0.0, h)
+
+    def _submit_row(self, h_s: float, tau_values) -> list[tuple[np.ndarray, list]]:
+        """Assemble the matrices of one h (grouped by lifting depth d) and start their eigenvalue
+        problems, on the worker threads when there are enough of them. Returns the pending groups."""
         h = _check_h_tau(h_s, 0.0)[0]
         taus = np.atleast_1d(np.asarray(tau_values, dtype=float))
-        split = [split_delay(h, t) for t in taus]
-        out: list[np.ndarray | None] = [None] * len(taus)
-        ds = np.array([s[0] for s in split])
-        tps = np.array([s[1] for s in split])
+        ds, tps = self._split_many(h, taus)
+        pending = []
         for d in np.unique(ds):
             idx = np.flatnonzero(ds == d)
-            ev = self._eigvals_stack(self._stack(h, tps[idx], int(d)))
+            S = self._stack(h, tps[idx], int(d))
             self.n_eig_evals += len(idx)
-            for i, e in zip(idx, ev, strict=True):
-                out[i] = e
+            if self.threads == 1 or len(idx) < 8:
+                pending.append((idx, [np.linalg.eigvals(S)]))
+                continue
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="ncs-eig")
+            chunks = np.array_split(np.arange(len(idx)), min(self.threads, len(idx)))
+            pending.append((idx, [self._pool.submit(np.linalg.eigvals, S[c]) for c in chunks]))
+        return pending
+
+    @staticmethod
+    def _parts(parts: list) -> np.ndarray:
+        return np.concatenate([p.result() if hasattr(p, "result") else p for p in parts])
+
+    def _collect_rho(self, pending, size: int) -> np.ndarray:
+        out = np.empty(size)
+        for idx, parts in pending:
+            out[idx] = np.max(np.abs(self._parts(parts)), axis=-1)
         return out
 
-    def _eigvals_stack(self, S: np.ndarray) -> np.ndarray:
-        k = S.shape[0]
-        if self.threads == 1 or k < 8:
-            return np.linalg.eigvals(S)
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="ncs-eig")
-        chunks = np.array_split(np.arange(k), min(self.threads, k))
-        parts = self._pool.map(lambda ix: np.linalg.eigvals(S[ix]), chunks)
-        return np.concatenate(list(parts))
+    def eigvals_row(self, h_s: float, tau_values) -> list[np.ndarray]:
+        """All eigenvalues for one h and several absolute τ (list, one array per τ)."""
+        pending = self._submit_row(h_s, tau_values)
+        out: list[np.ndarray | None] = [None] * sum(len(idx) for idx, _ in pending)
+        for idx, parts in pending:
+            for i, e in zip(idx, self._parts(parts), strict=True):
+                out[i] = e
+        return out
 
     def close(self) -> None:
         """Shut down the worker threads (also done at garbage collection)."""
@@ -581,7 +606,8 @@ class NcsEvaluator:
 
     def rho_row(self, h_s: float, tau_values) -> np.ndarray:
         """Spectral radius for one h and an array of absolute τ (s), batched."""
-        return np.array([np.max(np.abs(e)) for e in self.eigvals_row(h_s, tau_values)])
+        taus = np.atleast_1d(np.asarray(tau_values, dtype=float))
+        return self._collect_rho(self._submit_row(h_s, taus), taus.size)
 
     def rho(self, h_s: float, tau_s: float) -> float:
         return float(self.rho_row(h_s, [tau_s])[0])
@@ -593,12 +619,23 @@ class NcsEvaluator:
     def rho_grid(self, h_values, tau_values, relative: bool = False, callback=None) -> np.ndarray:
         """ρ on a grid, shape (len(h_values), len(tau_values)).
 
-        τ is absolute (s) or, with relative=True, the ratio τ/h. `callback(i)` is called after row i."""
+        τ is absolute (s) or, with relative=True, the ratio τ/h. Rows are pipelined: the next row is
+        assembled while the worker threads solve the previous rows' eigenvalue problems.
+        `callback(i)` is called when row i is done."""
         hs = np.atleast_1d(np.asarray(h_values, dtype=float))
         ts = np.atleast_1d(np.asarray(tau_values, dtype=float))
         out = np.empty((len(hs), len(ts)))
+        in_flight: list[tuple[int, list]] = []
+        depth = 2 if self.threads > 1 else 0
         for i, h in enumerate(hs):
-            out[i] = self.rho_row(h, ts * h if relative else ts)
+            in_flight.append((i, self._submit_row(h, ts * h if relative else ts)))
+            while len(in_flight) > depth:
+                j, pending = in_flight.pop(0)
+                out[j] = self._collect_rho(pending, ts.size)
+                if callback is not None:
+                    callback(j)
+        for j, pending in in_flight:
+            out[j] = self._collect_rho(pending, ts.size)
             if callback is not None:
-                callback(i)
+                callback(j)
         return out

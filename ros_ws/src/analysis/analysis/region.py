@@ -210,10 +210,13 @@ def compute_region(
     n0 = evaluator.n_eig_evals
     t0 = time.perf_counter()
     try:
-        rho = np.empty((hs.size, ts.size))
-        for i, h in enumerate(hs):
-            rho[i] = evaluator.rho_row(h, tau_s[i])
-            bar.update()
+        if hasattr(evaluator, "rho_grid"):  # pipelined rows (NcsEvaluator)
+            rho = np.asarray(evaluator.rho_grid(hs, ts, relative=relative, callback=bar.update), dtype=float)
+        else:
+            rho = np.empty((hs.size, ts.size))
+            for i, h in enumerate(hs):
+                rho[i] = evaluator.rho_row(h, tau_s[i])
+                bar.update()
     finally:
         bar.close()
     t1 = time.perf_counter()
