@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES = [
     "analysis.commands.plant",
     "analysis.commands.region",
+    "analysis.commands.simulate",
 ]
 
 

@@ -102,6 +102,7 @@ class HybridResult:
     diverged: dict | None
     plant_events: list[tuple[float, str]]
     wall_s: float = 0.0
+    s_ratio: np.ndarray | None = None  # generator ratings on the system base
 
     def achieved_delays_s(self) -> np.ndarray:
         """Sample-to-application delay of every applied command."""
@@ -290,7 +291,7 @@ def run_scenario(scenario: Scenario, plant_kind: str = "nonlinear", progress: bo
         t, outs, ins = t[keep], outs[keep], ins[keep]
     return HybridResult(scenario, t, outs, ins, model.output_names, model.input_names,
                         [sim.samples[k] for k in sorted(sim.samples)], sim.link.stats(), sim.counters, diverged,
-                        sim.plant_events, wall)
+                        sim.plant_events, wall, params.s_ratio)
 
 
 def _thin(t: np.ndarray, interval: float) -> np.ndarray:

@@ -1,0 +1,83 @@
+"""Time-domain subcommands: simulate (offline hybrid simulation of a scenario)."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="offline hybrid simulation of a scenario (plant + control law + network)")
+    p.add_argument("scenario", help="built-in scenario name or scenario file (.yaml)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--plant", choices=["nonlinear", "linear"], default="nonlinear")
+    p.add_argument("--no-plot", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+    p = sub.add_parser("validate-boundary", help="simulated vs analytic stability boundary (bisection on tau)")
+    p.add_argument("--h", default="0.1,0.2,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.65",
+                   help="comma-separated reporting periods in s (default %(default)s)")
+    p.add_argument("--case", default="ieee13_microgrid")
+    p.add_argument("--tol", type=float, default=1e-3, help="bisection tolerance in s (default %(default)s)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_validate_boundary)
+    p = sub.add_parser("scenarios", help="list the built-in scenarios")
+    p.set_defaults(func=cmd_scenarios)
+
+
+def cmd_scenarios(args) -> int:
+    from ..scenario import builtin_scenarios, load_scenario
+
+    for name in builtin_scenarios():
+        print(f"{name:<24} {load_scenario(name).description}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from ..hybrid import run_scenario
+    from ..run_outputs import write_run_outputs
+    from ..scenario import load_scenario
+    from ..verdict import run_metrics
+
+    sc = load_scenario(args.scenario)
+    print(f"simulating {sc.name}: {sc.duration_s:g} s, {len(sc.events)} events, {len(sc.phases)} cyber phase(s)")
+    result = run_scenario(sc, args.plant)
+    metrics = run_metrics(result)
+    paths = write_run_outputs(result, metrics, args.out, plot=not args.no_plot)
+    d = metrics["verdict_detail"]
+    print(f"  {metrics['verdict']}: {d['reason']}")
+    if result.diverged:
+        print(f"  diverged: {result.diverged['message']}")
+    for ev in metrics["events"]:
+        st = ev["settling_time_s"]
+        print(f"  t = {ev['at_s']:7.2f} s {','.join(ev['events']):<28} settles (+-{metrics['band_pu']:g} p.u.) "
+              f"{f'in {st:.1f} s' if st is not None else 'not within the stage'}; "
+              f"f {ev['f_min_pu']:.4f}..{ev['f_max_pu']:.4f}, V {ev['v_min_pu']:.4f}..{ev['v_max_pu']:.4f}")
+    ad = metrics["cyber"]["achieved_delay_s"]
+    if ad.get("count"):
+        print(f"  achieved sample-to-application delay: mean {ad['mean'] * 1e3:.1f} ms, std {ad['std'] * 1e3:.1f} ms, "
+              f"p99 {ad['p99'] * 1e3:.1f} ms over {ad['count']} commands")
+    print(f"  {metrics['simulated_s']:.0f} s simulated in {result.wall_s:.1f} s wall "
+          f"({metrics['simulated_s'] / max(result.wall_s, 1e-9):.0f}x real time)")
+    print("  wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def cmd_validate_boundary(args) -> int:
+    import time
+
+    from ..validate import ValidationSettings, validate_boundary, write_validation_outputs
+
+    try:
+        hs = [float(x) for x in args.h.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--h must be comma-separated numbers (got {args.h!r})") from None
+    if not hs or any(not h > 0 for h in hs):
+        raise ValueError(f"--h values must be > 0 (got {args.h!r})")
+    if not args.tol > 0:
+        raise ValueError(f"--tol must be > 0 (got {args.tol})")
+    t0 = time.perf_counter()
+    res = validate_boundary(hs, ValidationSettings(case=args.case, tol_s=args.tol), workers=args.workers)
+    res["wall_s"] = time.perf_counter() - t0
+    paths = write_validation_outputs(res, args.out)
+    print(f"validated {len(res['boundaries'])} boundary crossings at {len(hs)} reporting periods in "
+          f"{res['wall_s']:.0f} s")
+    print("  wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
