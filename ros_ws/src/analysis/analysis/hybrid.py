@@ -32,6 +32,10 @@ from .scenario import Scenario
 # then deliveries to the MGC (so a zero-delay loop closes within the same instant), then deadlines.
 _PRIO = {"plant_event": 0, "perturb": 1, "phase": 2, "command": 3, "sample": 4, "report": 5, "deadline": 6,
          "end": 9}
+# Only these events touch the plant, so only their times split its integration. The ROS plant node
+# integrates over exactly the same intervals (samples, input changes, network events, the end),
+# which makes lockstep runs equal to offline runs.
+PLANT_TIMES = ("plant_event", "command", "sample", "end")
 
 
 class LinearPlant:
@@ -153,7 +157,8 @@ class HybridSimulation:
                 t, _, _, kind, payload = heapq.heappop(self._heap)
                 if t > sc.duration_s:
                     break
-                self.plant.advance(self._u, t, trace)
+                if kind in PLANT_TIMES:
+                    self.plant.advance(self._u, t, trace)
                 if kind == "end":
                     break
                 getattr(self, f"_on_{kind}")(t, payload)
