@@ -270,6 +270,12 @@ def run_scenario(scenario: Scenario, plant_kind: str = "nonlinear", progress: bo
     from sim_plant.simulate import Simulator, Trace
 
     case = load_case(scenario.case)
+    for i, ev in enumerate(scenario.events):
+        if ev.event not in case.events:
+            from .scenario import ScenarioError
+
+            raise ScenarioError(f"events[{i}].event", f"unknown event {ev.event!r} of case {case.name} "
+                                f"(known: {', '.join(case.events)})")
     model = PlantModel(case, topology_with(case, None if scenario.loads is None else list(scenario.loads)))
     op = model.initialise()
     y0 = model.outputs(op.x, op.y)
