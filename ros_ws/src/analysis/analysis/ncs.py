@@ -490,7 +490,9 @@ class NcsEvaluator:
         kw = dict(method=self.method, cond_limit=self.cond_limit, threads=self.threads, name=self.name,
                   _modal=self._modal, _quiet=True)
         if self.K is not None:
-            return NcsEvaluator(self.A, self.B, self.C, K=g * self.K, **kw)
+            ev = NcsEvaluator(self.A, self.B, self.C, K=g * self.K, **kw)
+            ev.method_reason = self.method_reason
+            return ev
         if self._ctrl_fun is not None:
             fun = self._ctrl_fun
 
@@ -498,10 +500,13 @@ class NcsEvaluator:
                 Ac, Bc, Cc, Dc = fun(h_s)
                 return Ac, Bc, g * np.asarray(Cc, dtype=float), g * np.asarray(Dc, dtype=float)
 
-            return NcsEvaluator(self.A, self.B, self.C, controller=scaled, **kw)
-        Ac, Bc, Cc, Dc = self.controller
-        return NcsEvaluator(self.A, self.B, self.C, controller=(Ac, Bc, g * np.asarray(Cc, dtype=float),
-                                                                 g * np.asarray(Dc, dtype=float)), **kw)
+            ev = NcsEvaluator(self.A, self.B, self.C, controller=scaled, **kw)
+        else:
+            Ac, Bc, Cc, Dc = self.controller
+            ctrl = (Ac, Bc, g * np.asarray(Cc, dtype=float), g * np.asarray(Dc, dtype=float))
+            ev = NcsEvaluator(self.A, self.B, self.C, controller=ctrl, **kw)
+        ev.method_reason = self.method_reason
+        return ev
 
     @property
     def fast(self) -> bool:
