@@ -5,8 +5,8 @@ change of cyber phase), the run is cut into windows of ``window_s``; in each win
 deviation of f_PCC and of V_PCC from 1 p.u. is taken, p_1..p_N. The run is
 * unstable if it diverged, or if the log-peaks of windows 2..N grow at a rate sigma > sigma_tol
   (least-squares slope), or if p_N > growth_ratio * p_1 (an oscillation that grew and saturated
-  into a limit cycle), or if p_N > sustained_pu while not decaying (sigma > -sigma_tol: a large
-  oscillation that neither grows nor dies, e.g. a limit cycle from the start of the window);
+  into a limit cycle), or if p_N > sustained_pu and p_N > p_1 / 2 (a large oscillation that has not
+  died down by the end of the run, e.g. a limit cycle reached within the first window);
 * stable otherwise (including when every p_j after the first is below ``floor_pu``).
 The growth rate sigma (1/s) is reported: near the boundary it crosses zero, which is what a
 bisection on the delay looks for.
@@ -55,7 +55,7 @@ def growth_verdict(t: np.ndarray, f: np.ndarray, v: np.ndarray, t0: float, diver
     logp = np.log(np.maximum(tail_p, 1e-300))
     sigma = float(np.polyfit(tail_t, logp, 1)[0]) if tail_p.size >= 2 else 0.0
     grew = peaks_a[-1] > rule.growth_ratio * peaks_a[0]
-    sustained = peaks_a[-1] > rule.sustained_pu and sigma > -rule.sigma_tol_per_s
+    sustained = peaks_a[-1] > rule.sustained_pu and peaks_a[-1] > 0.5 * peaks_a[0]
     unstable = sigma > rule.sigma_tol_per_s or grew or sustained
     if unstable:
         if sigma > rule.sigma_tol_per_s:

@@ -1,0 +1,119 @@
+"""`mgncs demo`: the main job on the built-in case, end to end, with a Markdown report."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="the main job on the built-in case: power flow, linearisation, stability "
+                                    "region, gains sweep, time-domain scenarios, validation; writes report.md")
+    p.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="smaller grids and fewer scenarios")
+    p.set_defaults(func=cmd_demo)
+
+
+def _step(title: str):
+    print(f"\n== {title}", flush=True)
+    return time.perf_counter()
+
+
+def cmd_demo(args) -> int:
+    import numpy as np
+
+    from sim_plant.case import load_case
+    from sim_plant.powerflow import solve_power_flow, topology_with
+
+    from ..hybrid import run_scenario
+    from ..microgrid_ncs import build_microgrid_ncs
+    from ..region import (
+        compute_region,
+        eigen_trajectories,
+        gains_sweep,
+        write_eigen_trajectories,
+        write_gains_sweep_outputs,
+        write_region_outputs,
+    )
+    from ..run_outputs import write_run_outputs
+    from ..scenario import load_scenario
+    from ..verdict import run_metrics
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = ["# mgncs demo: islanded IEEE 13-node microgrid", ""]
+    t_all = time.perf_counter()
+
+    t0 = _step("power flow at the three restoration stages")
+    case = load_case()
+    md += ["## Power flow (PCC at 1.0 p.u., sharing by rating)", "",
+           "| loads served | G1 kW | G2 kW | G3 kW | total kW | V684 | V680 | V675 | V634 |", "|---|---|---|---|---|---|---|---|---|"]
+    for served in ([], ["671"], ["671", "675"]):
+        d = solve_power_flow(case, topology_with(case, served)).to_dict()
+        v = {b["name"]: b["v_pu"] for b in d["buses"]}
+        g = [x["p_kw"] for x in d["generators"]]
+        md.append(f"| {'+'.join(served) or 'base'} | {g[0]:.1f} | {g[1]:.1f} | {g[2]:.1f} | "
+                  f"{d['total_generation_kw']:.1f} | {v['684']:.4f} | {v['680']:.4f} | {v['675']:.4f} | {v['634']:.4f} |")
+        print(f"  {'+'.join(served) or 'base':>8}: {d['total_generation_kw']:.1f} kW")
+    md.append("")
+
+    t0 = _step("linearisation")
+    mg = build_microgrid_ncs()
+    paths = mg.lin.save(out / "model")
+    modes = mg.lin.modes()
+    lam = np.linalg.eigvals(mg.lin.A)
+    md += ["## Linear model", "", f"A {mg.lin.A.shape}, B {mg.lin.B.shape}; open loop max Re(lambda) = "
+           f"{lam.real.max():.4f} 1/s. Slowest modes:", "", "| Re | Im | f (Hz) | damping | states |", "|---|---|---|---|---|"]
+    md += [f"| {m['real']:.4f} | {m['imag']:.4f} | {m['freq_hz']:.3f} | {m['damping']:.3f} | {', '.join(m['states'])} |"
+           for m in modes[:6]]
+    md += ["", f"Files: {', '.join(p.name for p in paths.values())} in `model/`.", ""]
+
+    t0 = _step("stability region (exact controller and paper formulation)")
+    hs = np.linspace(0.02, 1.0, 25 if args.quick else 50)
+    ts = np.linspace(0.0, 0.6, 31 if args.quick else 61)
+    md += ["## Stability region in the (h, tau) plane", ""]
+    for ctl in ("exact", "paper"):
+        ev = mg.evaluator(ctl)
+        r = compute_region(ev, hs, ts, progress=True, model_name=f"{mg.name} ({ctl} controller)")
+        write_region_outputs(r, out / f"region_{ctl}")
+        s = json.loads((out / f"region_{ctl}" / "summary.json").read_text())
+        d04, d06 = ev.dominant(0.4, 0.0), ev.dominant(0.6, 0.0)
+        md += [f"### {ctl} controller", "", f"![region](region_{ctl}/region.png)", "",
+               f"- largest stable h at tau = 0: **{s['h_max_at_tau0_s']:.4f} s** (paper: about 0.49 s)",
+               f"- largest stable h for any tau: {s['h_max_any_tau_s']:.4f} s; tip at tau = "
+               f"{(s.get('tip') or {}).get('tau_s', float('nan')):.4f} s; lower tau boundary: "
+               f"{s['lower_boundary_exists']}",
+               f"- dominant eigenvalue at (0.4 s, 0): {d04.real:.4f}{d04.imag:+.4f}j (|.| = {abs(d04):.4f}; paper 0.9570); "
+               f"at (0.6 s, 0): {d06.real:.4f}{d06.imag:+.4f}j (|.| = {abs(d06):.4f}; paper -1.2676)",
+               f"- critical design point (margin 10 %): {s.get('critical_point')}", ""]
+        print(f"  {ctl}: h_max(tau=0) = {s['h_max_at_tau0_s']:.4f} s")
+
+    t0 = _step("gains sweep and eigenvalue trajectories (exact controller)")
+    sweep = gains_sweep(lambda g: mg.evaluator("exact", kp_gain=g), hs[::2], ts[::2], (1.0, 1.5, 2.0),
+                        model_name=mg.name)
+    write_gains_sweep_outputs(sweep, out / "gains_sweep")
+    traj = eigen_trajectories(lambda g: mg.evaluator("exact", kp_gain=g), 0.2, 0.02, np.linspace(0.5, 3, 26),
+                              n_eigs=2, model_name=mg.name)
+    write_eigen_trajectories(traj, out / "trajectories")
+    md += ["## Controller gains", "", "![gains](gains_sweep/gains_sweep.png) ![traj](trajectories/eigen_trajectories.png)",
+           "", "| K_P multiplier | stable grid points |", "|---|---|"]
+    md += [f"| {g:g} | {int(r.stable.sum())} |" for g, r in zip(sweep.multipliers, sweep.regions, strict=True)]
+    md.append("")
+
+    t0 = _step("time-domain scenarios (offline hybrid simulation)")
+    md += ["## Time-domain scenarios (nonlinear plant, control law, network model)", "",
+           "| scenario | verdict | reason | wall s |", "|---|---|---|---|"]
+    names = ["latency_step_h040", "latency_step_h060"] + ([] if args.quick else ["heavy_load_no_latency"])
+    for name in names:
+        res = run_scenario(load_scenario(name))
+        met = run_metrics(res)
+        write_run_outputs(res, met, out / "scenarios" / name)
+        md.append(f"| {name} | {met['verdict']} | {met['verdict_detail']['reason']} | {res.wall_s:.1f} |")
+        print(f"  {name}: {met['verdict']} ({res.wall_s:.1f} s wall)")
+    md += ["", "Plots: `scenarios/<name>/pcc.png`, `scenarios/<name>/powers.png`.", ""]
+    _ = t0
+    md.append(f"Total demo time {time.perf_counter() - t_all:.0f} s.")
+    (out / "report.md").write_text("\n".join(md) + "\n")
+    print(f"\nreport: {out / 'report.md'}")
+    return 0
