@@ -8,8 +8,11 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="the main job on the built-in case: power flow, linearisation, stability "
-                                    "region, gains sweep, time-domain scenarios, validation; writes report.md")
+    p = sub.add_parser(
+        "demo",
+        help="the main job on the built-in case: power flow, linearisation, stability "
+        "region, gains sweep, time-domain scenarios, validation; writes report.md",
+    )
     p.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="smaller grids and fewer scenarios")
     p.set_defaults(func=cmd_demo)
@@ -47,14 +50,20 @@ def cmd_demo(args) -> int:
 
     t0 = _step("power flow at the three restoration stages")
     case = load_case()
-    md += ["## Power flow (PCC at 1.0 p.u., sharing by rating)", "",
-           "| loads served | G1 kW | G2 kW | G3 kW | total kW | V684 | V680 | V675 | V634 |", "|---|---|---|---|---|---|---|---|---|"]
+    md += [
+        "## Power flow (PCC at 1.0 p.u., sharing by rating)",
+        "",
+        "| loads served | G1 kW | G2 kW | G3 kW | total kW | V684 | V680 | V675 | V634 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for served in ([], ["671"], ["671", "675"]):
         d = solve_power_flow(case, topology_with(case, served)).to_dict()
         v = {b["name"]: b["v_pu"] for b in d["buses"]}
         g = [x["p_kw"] for x in d["generators"]]
-        md.append(f"| {'+'.join(served) or 'base'} | {g[0]:.1f} | {g[1]:.1f} | {g[2]:.1f} | "
-                  f"{d['total_generation_kw']:.1f} | {v['684']:.4f} | {v['680']:.4f} | {v['675']:.4f} | {v['634']:.4f} |")
+        md.append(
+            f"| {'+'.join(served) or 'base'} | {g[0]:.1f} | {g[1]:.1f} | {g[2]:.1f} | "
+            f"{d['total_generation_kw']:.1f} | {v['684']:.4f} | {v['680']:.4f} | {v['675']:.4f} | {v['634']:.4f} |"
+        )
         print(f"  {'+'.join(served) or 'base':>8}: {d['total_generation_kw']:.1f} kW")
     md.append("")
 
@@ -63,10 +72,18 @@ def cmd_demo(args) -> int:
     paths = mg.lin.save(out / "model")
     modes = mg.lin.modes()
     lam = np.linalg.eigvals(mg.lin.A)
-    md += ["## Linear model", "", f"A {mg.lin.A.shape}, B {mg.lin.B.shape}; open loop max Re(lambda) = "
-           f"{lam.real.max():.4f} 1/s. Slowest modes:", "", "| Re | Im | f (Hz) | damping | states |", "|---|---|---|---|---|"]
-    md += [f"| {m['real']:.4f} | {m['imag']:.4f} | {m['freq_hz']:.3f} | {m['damping']:.3f} | {', '.join(m['states'])} |"
-           for m in modes[:6]]
+    md += [
+        "## Linear model",
+        "",
+        f"A {mg.lin.A.shape}, B {mg.lin.B.shape}; open loop max Re(lambda) = {lam.real.max():.4f} 1/s. Slowest modes:",
+        "",
+        "| Re | Im | f (Hz) | damping | states |",
+        "|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {m['real']:.4f} | {m['imag']:.4f} | {m['freq_hz']:.3f} | {m['damping']:.3f} | {', '.join(m['states'])} |"
+        for m in modes[:6]
+    ]
     md += ["", f"Files: {', '.join(p.name for p in paths.values())} in `model/`.", ""]
 
     t0 = _step("stability region (exact controller and paper formulation)")
@@ -79,31 +96,50 @@ def cmd_demo(args) -> int:
         write_region_outputs(r, out / f"region_{ctl}")
         s = json.loads((out / f"region_{ctl}" / "summary.json").read_text())
         d04, d06 = ev.dominant(0.4, 0.0), ev.dominant(0.6, 0.0)
-        md += [f"### {ctl} controller", "", f"![region](region_{ctl}/region.png)", "",
-               f"- largest stable h at tau = 0: **{s['h_max_at_tau0_s']:.4f} s** (paper: about 0.49 s)",
-               f"- largest stable h for any tau: {s['h_max_any_tau_s']:.4f} s; tip at tau = "
-               f"{(s.get('tip') or {}).get('tau_s', float('nan')):.4f} s; lower tau boundary: "
-               f"{s['lower_boundary_exists']}",
-               f"- dominant eigenvalue at (0.4 s, 0): {d04.real:.4f}{d04.imag:+.4f}j (|.| = {abs(d04):.4f}; paper 0.9570); "
-               f"at (0.6 s, 0): {d06.real:.4f}{d06.imag:+.4f}j (|.| = {abs(d06):.4f}; paper -1.2676)",
-               f"- critical design point (margin 10 %): {s.get('critical_point')}", ""]
+        md += [
+            f"### {ctl} controller",
+            "",
+            f"![region](region_{ctl}/region.png)",
+            "",
+            f"- largest stable h at tau = 0: **{s['h_max_at_tau0_s']:.4f} s** (paper: about 0.49 s)",
+            f"- largest stable h for any tau: {s['h_max_any_tau_s']:.4f} s; tip at tau = "
+            f"{(s.get('tip') or {}).get('tau_s', float('nan')):.4f} s; lower tau boundary: "
+            f"{s['lower_boundary_exists']}",
+            f"- dominant eigenvalue at (0.4 s, 0): {d04.real:.4f}{d04.imag:+.4f}j "
+            f"(|.| = {abs(d04):.4f}; paper 0.9570); "
+            f"at (0.6 s, 0): {d06.real:.4f}{d06.imag:+.4f}j (|.| = {abs(d06):.4f}; paper -1.2676)",
+            f"- critical design point (margin 10 %): {s.get('critical_point')}",
+            "",
+        ]
         print(f"  {ctl}: h_max(tau=0) = {s['h_max_at_tau0_s']:.4f} s")
 
     t0 = _step("gains sweep and eigenvalue trajectories (exact controller)")
-    sweep = gains_sweep(lambda g: mg.evaluator("exact", kp_gain=g), hs[::2], ts[::2], (1.0, 1.5, 2.0),
-                        model_name=mg.name)
+    sweep = gains_sweep(
+        lambda g: mg.evaluator("exact", kp_gain=g), hs[::2], ts[::2], (1.0, 1.5, 2.0), model_name=mg.name
+    )
     write_gains_sweep_outputs(sweep, out / "gains_sweep")
-    traj = eigen_trajectories(lambda g: mg.evaluator("exact", kp_gain=g), 0.2, 0.02, np.linspace(0.5, 3, 26),
-                              n_eigs=2, model_name=mg.name)
+    traj = eigen_trajectories(
+        lambda g: mg.evaluator("exact", kp_gain=g), 0.2, 0.02, np.linspace(0.5, 3, 26), n_eigs=2, model_name=mg.name
+    )
     write_eigen_trajectories(traj, out / "trajectories")
-    md += ["## Controller gains", "", "![gains](gains_sweep/gains_sweep.png) ![traj](trajectories/eigen_trajectories.png)",
-           "", "| K_P multiplier | stable grid points |", "|---|---|"]
+    md += [
+        "## Controller gains",
+        "",
+        "![gains](gains_sweep/gains_sweep.png) ![traj](trajectories/eigen_trajectories.png)",
+        "",
+        "| K_P multiplier | stable grid points |",
+        "|---|---|",
+    ]
     md += [f"| {g:g} | {int(r.stable.sum())} |" for g, r in zip(sweep.multipliers, sweep.regions, strict=True)]
     md.append("")
 
     t0 = _step("time-domain scenarios (offline hybrid simulation)")
-    md += ["## Time-domain scenarios (nonlinear plant, control law, network model)", "",
-           "| scenario | verdict | reason | wall s |", "|---|---|---|---|"]
+    md += [
+        "## Time-domain scenarios (nonlinear plant, control law, network model)",
+        "",
+        "| scenario | verdict | reason | wall s |",
+        "|---|---|---|---|",
+    ]
     names = ["latency_step_h040", "latency_step_h060"] + ([] if args.quick else ["heavy_load_no_latency"])
     for name in names:
         res = run_scenario(load_scenario(name))
