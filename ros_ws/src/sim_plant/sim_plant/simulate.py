@@ -73,8 +73,7 @@ class Simulator:
         self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref, model.frame_angle,
                                 model.frame_speed)
         self.stats = SolverStats()
-        self._lu = None
-        self._lu_dt = None
+        self._lu: dict[float, tuple] = {}  # step size -> LU factors of the Newton matrix
         self._prev = None  # last accepted (z, step) for the predictor
         self._f0 = None    # (u, f) at the last accepted point
         self.solve_network()
@@ -88,7 +87,7 @@ class Simulator:
         """Apply a named case event at the current time; states are continuous, the network jumps."""
         self.model.apply_event(name)
         self.stats.events += 1
-        self._lu = None
+        self._lu.clear()
         self._prev = None
         self._f0 = None
         self.solve_network()
@@ -193,22 +192,28 @@ class Simulator:
         else:
             z[:nx] += h * f0
         for attempt in range(2):
-            if attempt == 1 or self._lu is None or abs(self._lu_dt - h) > 1e-12 * h:
-                self._lu = lu_factor(complex_step_jacobian(lambda zz: res(zz)[0], z))
-                self._lu_dt = h
+            # Factorisations are kept per step size and reused for steps within 20 % of it (a chord
+            # Newton method): input changes at random instants make every short step a new size.
+            near = [k for k in self._lu if abs(k - h) <= 0.2 * h] if attempt == 0 else []
+            if near:
+                lu = self._lu[min(near, key=lambda k: abs(k - h))]
+            else:
+                if len(self._lu) > 16:
+                    self._lu.clear()
+                lu = self._lu[h] = lu_factor(complex_step_jacobian(lambda zz: res(zz)[0], z))
                 self.stats.jacobians += 1
             zz = z.copy()
             for it in range(10):
                 r, f = res(zz)
                 if np.max(np.abs(r)) < self.tol:
                     if it > 3:
-                        self._lu = None  # slow convergence: the Jacobian is stale (angles rotate)
+                        self._lu.clear()  # slow convergence: the Jacobians are stale
                     self._prev = (np.concatenate([s.x, s.y]), h)
                     self._f0 = (u.copy(), f, speed)
                     s.frame_angle, s.frame_speed = phi_next, speed
                     self._accept(zz, h)
                     return True
-                zz -= lu_solve(self._lu, r)
+                zz -= lu_solve(lu, r)
                 self.stats.newton_iterations += 1
                 if not np.all(np.isfinite(zz)):
                     break
