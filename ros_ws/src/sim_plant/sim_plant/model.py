@@ -88,8 +88,10 @@ class PlantModel:
         self.vr_held: np.ndarray | None = None  # AVR limiter state frozen by the integrator
         self._param_cache: dict = {}
         self._u_dummy = np.ones(self.nu)  # g does not depend on u
-        for name in GEN_STATES:
+        for k, name in enumerate(GEN_STATES):
             setattr(self, f"i_{name}", self.gen_state_index(name))
+            # The same entries as a strided slice: a view, much cheaper than fancy indexing.
+            setattr(self, f"s_{name}", slice(k, k + NG_STATES * self.ng, NG_STATES))
         self.gen_bus_i = self.nb + self.gen_bus
         self.refresh_network()
 
@@ -171,7 +173,7 @@ class PlantModel:
 
     def _machine(self, x, y, P):
         """Stator algebra: dq voltages and currents, electrical power, on machine base."""
-        delta, eq1, ed1 = x[self.i_delta], x[self.i_eq1], x[self.i_ed1]
+        delta, eq1, ed1 = x[self.s_delta], x[self.s_eq1], x[self.s_ed1]
         vr, vi = y[self.gen_bus], y[self.gen_bus_i]
         sd, cd = np.sin(delta), np.cos(delta)
         vd = vr * sd - vi * cd
@@ -192,9 +194,9 @@ class PlantModel:
         nd = x.ndim
         P = self._params(nd)
         sd, cd, vd, vq, i_d, i_q, vr, vi = self._machine(x, y, P)
-        omega, eq1, ed1 = x[self.i_omega], x[self.i_eq1], x[self.i_ed1]
-        vm, vr_, rf, efd = x[self.i_vm], x[self.i_vr], x[self.i_rf], x[self.i_efd]
-        tg1, tg2, tg3 = x[self.i_tg1], x[self.i_tg2], x[self.i_tg3]
+        omega, eq1, ed1 = x[self.s_omega], x[self.s_eq1], x[self.s_ed1]
+        vm, vr_, rf, efd = x[self.s_vm], x[self.s_vr], x[self.s_rf], x[self.s_efd]
+        tg1, tg2, tg3 = x[self.s_tg1], x[self.s_tg2], x[self.s_tg3]
         w_ref, v_ref = u[: self.ng], u[self.ng:]
         if nd > 1 and w_ref.ndim == 1:
             w_ref, v_ref = w_ref[:, None], v_ref[:, None]
@@ -204,14 +206,14 @@ class PlantModel:
         dx = np.empty(x.shape, dtype=np.result_type(x, y, u))
         # Swing and two-axis flux dynamics.
         dw = omega - 1.0
-        dx[self.i_delta] = self.omega_b * (omega - self.frame_speed)
+        dx[self.s_delta] = self.omega_b * (omega - self.frame_speed)
         lead = tg2 + P["t3_tc"] * tg1
         pm = tg3 + P["t4_t5"] * lead
-        dx[self.i_omega] = (pm - te - P["d"] * dw) / P["two_h"]
-        dx[self.i_eq1] = (efd - eq1 - P["xd_xd1"] * i_d) / P["td01"]
-        dx[self.i_ed1] = (P["xq_xq1"] * i_q - ed1) / P["tq01"]
+        dx[self.s_omega] = (pm - te - P["d"] * dw) / P["two_h"]
+        dx[self.s_eq1] = (efd - eq1 - P["xd_xd1"] * i_d) / P["td01"]
+        dx[self.s_ed1] = (P["xq_xq1"] * i_q - ed1) / P["tq01"]
         # AVR / exciter (DC1A type) with reactive droop compensation in the measurement.
-        dx[self.i_vm] = (np.sqrt(vr * vr + vi * vi) + P["kv"] * qe - vm) / P["tr"]
+        dx[self.s_vm] = (np.sqrt(vr * vr + vi * vi) + P["kv"] * qe - vm) / P["tr"]
         fb = P["kf_tf"] * efd
         d_vr = (P["ka"] * (v_ref - vm - (fb - rf)) - vr_) / P["ta"]
         # Non-windup limiter: the regulator state stops at its limits. The integrator freezes which
@@ -221,17 +223,17 @@ class PlantModel:
             held = ((rv >= P["vr_max"]) & (rd > 0)) | ((rv <= P["vr_min"]) & (rd < 0))
         else:
             held = self.vr_held if nd == 1 else self.vr_held[:, None]
-        dx[self.i_vr] = np.where(held, 0.0, d_vr)
-        dx[self.i_rf] = (fb - rf) / P["tf"]
-        dx[self.i_efd] = (vr_ - (P["ke"] + P["ae"] * np.exp(P["be"] * efd)) * efd) / P["te"]
+        dx[self.s_vr] = np.where(held, 0.0, d_vr)
+        dx[self.s_rf] = (fb - rf) / P["tf"]
+        dx[self.s_efd] = (vr_ - (P["ke"] + P["ae"] * np.exp(P["be"] * efd)) * efd) / P["te"]
         # Turbine governor (PSAT type I): droop, output limits, servo, transient gain, lag.
         p_in = (w_ref - omega) * P["inv_r"]
         rp = np.real(p_in)
         p_in = np.where(rp > P["p_max"], P["p_max"] + 0.0 * p_in,
                         np.where(rp < P["p_min"], P["p_min"] + 0.0 * p_in, p_in))
-        dx[self.i_tg1] = (p_in - tg1) / P["ts"]
-        dx[self.i_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
-        dx[self.i_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]
+        dx[self.s_tg1] = (p_in - tg1) / P["ts"]
+        dx[self.s_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
+        dx[self.s_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]
         # PCC frequency measurement: washout of the bus angle, then a lag (PSAT/ANDES BusFreq).
         # The block sees the absolute angle (against the nominal frame), whatever frame we use.
         theta = self.pcc_angle(y) + self.frame_angle
