@@ -48,6 +48,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Setpoint.msg"
   "msg/LinkStatus.msg"
   "msg/SyncStep.msg"
+  "msg/PlantSample.msg"
+  "msg/PlantState.msg"
+  "msg/LossNotice.msg"
+  "msg/RunEvent.msg"
 )
 
 ament_export_dependencies(rosidl_default_runtime)

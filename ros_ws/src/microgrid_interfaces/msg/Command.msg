@@ -15,6 +15,9 @@ float64 sampled_time_s     # [s, sim clock] sample time of the measurements used
 float64 sent_time_s        # [s, sim clock] time the MGC handed it to the network
 float64 delivered_time_s   # [s, sim clock] time the cyber link delivered it to the LC
 float64 applied_time_s     # [s, sim clock] time the LC applied it to its references
+float64 scheduled_time_s   # [s, sim clock] time the update would happen without real transport latency:
+                           # the last report's emulated delivery (or the deadline). Lockstep: = sent_time_s;
+                           # realtime: <= sent_time_s (the difference is latency added by the real graph)
 
 float64 p_des_pu           # dispatched active power          [pu on S_base]
 float64 q_des_pu           # dispatched reactive power        [pu on S_base]

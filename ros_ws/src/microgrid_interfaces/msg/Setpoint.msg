@@ -5,7 +5,11 @@
 
 uint64 sample_index        # k of the command these references come from (last one received)
 string generator           # "G1", "G2", "G3"
-float64 applied_time_s     # [s, sim clock] time the references take effect in the plant
+float64 applied_time_s     # [s, sim clock] time the references take effect in the plant (from the LC:
+                           # the command's delivery; on /plant/applied: the achieved application time)
+float64 sampled_time_s     # [s, sim clock] sample time t_k of the command's measurements
+float64 scheduled_time_s   # [s, sim clock] application time the network emulation called for
+float64 configured_delay_s # [s] emulated sample-to-application delay: (scheduled compute - t_k) + downlink
 
 float64 omega_ref_pu       # speed / frequency reference      [pu on nominal angular frequency]
 float64 v_ref_pu           # terminal voltage reference       [pu on V_base of the generator bus]
