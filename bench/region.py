@@ -27,8 +27,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import scipy.linalg
+# Small matrices (40 × 40) gain nothing from a multi-threaded BLAS, and on a busy 2-core machine its
+# threads make expm/eigvals several times slower and erratic (measured: 0.4 → 2-12 ms per point for the
+# baseline). Pin BLAS to one thread for both methods; the fast evaluator parallelises its eigenvalue
+# problems itself. Must be set before numpy is imported; an explicit setting by the caller wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 for pkg in ("analysis", "sim_plant", "controllers"):  # work without an installed venv too
@@ -162,28 +169,36 @@ def bench(system, n: int, repeat: int, out_dir: Path | None) -> dict:
         fast = (ev, rho_fast)
     ev, rho_fast = fast
     grid_evals = ev.n_eig_evals
-    t0 = time.perf_counter()
-    make_evaluator(system, threads=1).rho_grid(hs, ratios, relative=True)
-    fast_1thread = time.perf_counter() - t0
+    one_wall, one_cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        make_evaluator(system, threads=1).rho_grid(hs, ratios, relative=True)
+        one_wall.append(time.perf_counter() - t0)
+        one_cpu.append(time.process_time() - c0)
+    fast_1thread, fast_1cpu = min(one_wall), min(one_cpu)
     print(f"[bench] n = {ev.n}, m = {ev.m}, controller states q = {ev.q}; evaluator: {ev.method_reason}")
     print(f"[bench] grid {n} x {n}: h = {hs[0]:.4g} .. {hs[-1]:.4g} s, tau = r*h with r = 0 .. 1 "
           f"({n * n} points, {grid_evals} eigenvalue evaluations)")
-    print(f"[bench] fast evaluator: best {min(fast_times):.3f} s of {repeat} "
-          f"(all: {', '.join(f'{t:.3f}' for t in fast_times)} s); single-threaded {fast_1thread:.3f} s")
+    print(f"[bench] machine load before the run: {os.getloadavg()[0]:.2f} (1-min average; other jobs skew "
+          "wall-clock times, CPU times are less sensitive)")
+    print(f"[bench] fast evaluator ({ev.threads} threads): best {min(fast_times):.3f} s of {repeat} "
+          f"(all: {', '.join(f'{t:.3f}' for t in fast_times)} s); single-threaded best {fast_1thread:.3f} s "
+          f"wall, {fast_1cpu:.3f} s CPU")
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rho_ref = straightforward_grid(system, hs, ratios)
-    base = time.perf_counter() - t0
+    base, base_cpu = time.perf_counter() - t0, time.process_time() - c0
     t_exp, t_eig = cost_breakdown(system, hs, ratios)
-    print(f"[bench] straightforward per point (expm + eigvals), whole grid: {base:.3f} s "
-          f"({1e3 * base / (n * n):.3f} ms/point: exponentials+assembly {1e3 * t_exp:.3f} ms, "
+    print(f"[bench] straightforward per point (expm + eigvals), whole grid: {base:.3f} s wall, {base_cpu:.3f} s "
+          f"CPU ({1e3 * base / (n * n):.3f} ms/point; on a sample: exponentials+assembly {1e3 * t_exp:.3f} ms, "
           f"eigvals {1e3 * t_eig:.3f} ms)")
     ratio = base / min(fast_times)
     ratio_1 = base / fast_1thread
+    ratio_cpu = base_cpu / fast_1cpu
     diff = np.abs(rho_fast - rho_ref) / np.maximum(1.0, rho_ref)
     n_diff = int(np.sum((rho_fast < 1.0) != (rho_ref < 1.0)))
-    print(f"[bench] speed ratio {ratio:.1f}x (target >= 10x); single-threaded {ratio_1:.1f}x; "
-          f"fast absolute {min(fast_times):.3f} s (target < 2 s)")
+    print(f"[bench] speed ratio {ratio:.1f}x wall (target >= 10x); single-threaded {ratio_1:.1f}x wall, "
+          f"{ratio_cpu:.1f}x CPU; fast absolute {min(fast_times):.3f} s (target < 2 s)")
     print(f"[bench]   note: eigvals alone take {1e3 * t_eig:.3f} ms of the baseline's "
           f"{1e3 * (t_exp + t_eig):.3f} ms per point; both methods must solve that eigenvalue problem, so "
           f"with free exponentials a single thread can gain at most {(t_exp + t_eig) / t_eig:.1f}x")
@@ -224,8 +239,8 @@ def bench(system, n: int, repeat: int, out_dir: Path | None) -> dict:
     if out_dir is not None:
         paths = write_region_outputs(result, out_dir / system["slug"])
         print(f"[bench] wrote {', '.join(str(p) for p in paths.values())}")
-    return {"name": name, "fast_s": min(fast_times), "base_s": base, "ratio": ratio, "verdicts_identical":
-            n_diff == 0, "refine_fraction": frac}
+    return {"name": name, "fast_s": min(fast_times), "base_s": base, "ratio": ratio, "ratio_cpu_1": ratio_cpu,
+            "verdicts_identical": n_diff == 0, "refine_fraction": frac}
 
 
 def main(argv=None) -> int:
@@ -235,7 +250,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="fast-evaluator repetitions (best is reported)")
     ap.add_argument("--out", type=Path, default=None, help="also write region.csv/summary.json/region.png")
     args = ap.parse_args(argv)
-    print(f"[bench] region: {os.cpu_count()} CPUs, numpy {np.__version__}, scipy {scipy.__version__}")
+    print(f"[bench] region: {os.cpu_count()} CPUs, numpy {np.__version__}, scipy {scipy.__version__}, "
+          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
     systems = []
     if args.system in ("builtin", "both"):
         built, info = load_builtin()
@@ -253,7 +269,8 @@ def main(argv=None) -> int:
     print("\n[bench] summary")
     for r in results:
         print(f"[bench]   {r['name']}: fast {r['fast_s']:.3f} s, straightforward {r['base_s']:.3f} s, "
-              f"ratio {r['ratio']:.1f}x, verdicts identical {r['verdicts_identical']}, "
+              f"ratio {r['ratio']:.1f}x (single-thread CPU {r['ratio_cpu_1']:.1f}x), "
+              f"verdicts identical {r['verdicts_identical']}, "
               f"refinement {100 * r['refine_fraction']:.1f} % of grid evaluations")
     return 0 if all(r["verdicts_identical"] for r in results) else 1
 
