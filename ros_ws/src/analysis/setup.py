@@ -14,5 +14,6 @@ setup(
     ],
     install_requires=["numpy", "scipy", "matplotlib", "controllers", "sim_plant"],
     python_requires=">=3.11",
-    entry_points={"console_scripts": ["mgncs = analysis.cli:main"]},
+    entry_points={"console_scripts": ["mgncs = analysis.cli:main",
+                                      "mgncs-recorder = analysis.nodes.recorder_node:main"]},
 )
