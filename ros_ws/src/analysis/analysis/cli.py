@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "analysis.commands.plant",
     "analysis.commands.region",
     "analysis.commands.simulate",
+    "analysis.commands.bag",
     "analysis.commands.demo",
 ]
 
