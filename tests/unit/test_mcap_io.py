@@ -331,3 +331,19 @@ def test_report_without_payload_messages_is_an_error(tmp_path, capsys):
     assert cli(["report", str(only_clock), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no Measurement or Command" in err[0]
+
+
+def test_recorder_sequence_gap_accounting():
+    from analysis.nodes.recorder_node import TopicStats, parse_topics
+
+    st = TopicStats("/t", MEAS)
+    for seq in [5, 6, 7, 10, 11, 15]:  # first seen at 5 (joined late: not a loss), then gaps of 2 and 3
+        st.track(seq, publishers=1)
+    assert st.seq_gap_lost == 5
+    two = TopicStats("/t", MEAS)
+    for seq in [1, 1, 2, 2, 3, 4, 4, 5, 5]:  # two publishers interleaved; the second skips 3
+        two.track(seq, publishers=2)
+    assert two.seq_gap_lost == 1
+    assert parse_topics("/a b:microgrid_interfaces/Measurement, /c") == [
+        ("/a", None), ("/b", MEAS), ("/c", None)]
+    assert parse_topics(["/a", "/b"]) == [("/a", None), ("/b", None)] and parse_topics("") == []

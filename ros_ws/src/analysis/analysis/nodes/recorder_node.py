@@ -374,7 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
     print("RECORDER_SUMMARY " + json.dumps(summary, sort_keys=True), flush=True)
     lost = summary["received"] - summary["written"]
-    print(f"mgncs-recorder: {summary['written']} of {summary['received']} received messages written on "
+    warn = "WARNING: " if lost or summary["seq_gap_lost"] or summary["dds_lost_events"] else ""
+    print(f"mgncs-recorder: {warn}{summary['written']} of {summary['received']} received messages written on "
           f"{len(summary['topics'])} topics to {summary['output']} ({summary['size_bytes']} bytes, "
           f"{summary['chunks']} chunks); not written {lost}; lost before reception (sequence gaps) "
           f"{summary['seq_gap_lost']}; DDS lost events {summary['dds_lost_events']}"
