@@ -152,9 +152,13 @@ def test_sigkill_leaves_the_file_readable_up_to_its_last_complete_chunk(ros_env,
     from analysis import mcap_io
 
     out = tmp_path / "killed.mcap"
-    rec = _recorder(ros_env, ros_procs, out, "-p", "flush_period:=0.25")
+    # 'all' = every topic, and /mgncs_test/measurement subscribed at start-up by its given type
+    rec = _recorder(ros_env, ros_procs, out, "-p", "flush_period:=0.25", "-p",
+                    "topics:=all /mgncs_test/measurement:microgrid_interfaces/msg/Measurement")
     _wait_for(lambda: "RECORDER_READY" in ros_procs.output("recorder")[0], 20, "recorder start",
               lambda: _diag(ros_procs, "recorder"))
+    first = ros_procs.output("recorder")[0].splitlines()
+    assert first[0] == "RECORDER_SUBSCRIBED /mgncs_test/measurement microgrid_interfaces/msg/Measurement", first
     ros_procs.start("pub", [ros_env.python, str(SUPPORT), "pub", str(RATE_HZ), "4", "20", "0.2"])
     _wait_for(lambda: all(f"RECORDER_SUBSCRIBED {t}" in ros_procs.output("recorder")[0] for t in S.TOPICS), 20,
               "subscriptions", lambda: _diag(ros_procs, "recorder", "pub"))

@@ -347,3 +347,4 @@ def test_recorder_sequence_gap_accounting():
     assert parse_topics("/a b:microgrid_interfaces/Measurement, /c") == [
         ("/a", None), ("/b", MEAS), ("/c", None)]
     assert parse_topics(["/a", "/b"]) == [("/a", None), ("/b", None)] and parse_topics("") == []
+    assert parse_topics("all /b:microgrid_interfaces/msg/Measurement") == [("all", None), ("/b", MEAS)]

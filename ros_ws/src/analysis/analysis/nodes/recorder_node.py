@@ -15,7 +15,9 @@ Parameters (all optional except ``output``):
     any publisher exists (reliable, volatile), so nothing published after the recorder is up is missed;
     a bare ``/name`` is subscribed when discovered. Empty: every topic the graph shows, re-discovered
     every ``discovery_period`` s (hidden topics, with a ``/_`` segment, are skipped; ``exclude`` is a
-    regular expression of topics to leave out).
+    regular expression of topics to leave out). An ``all`` entry means "every topic as well": e.g.
+    ``topics:="all /plant/state:microgrid_interfaces/msg/PlantState"`` records everything and is already
+    subscribed to /plant/state before its publisher starts (a topic named /all is written ``/all``).
 ``compression`` zstd | lz4 | none (default zstd); ``chunk_size`` bytes (default 262144)
 ``flush_period`` s (default 0.5): the current chunk is closed and written at least this often, so a
     SIGKILL loses at most the last ``flush_period`` of data (the file stays readable up to its last
@@ -87,7 +89,8 @@ class TopicStats:
 
 
 def parse_topics(value) -> list[tuple[str, str | None]]:
-    """'/a /b:pkg/msg/T' or ['/a', '/b:pkg/msg/T'] -> [('/a', None), ('/b', 'pkg/msg/T')]."""
+    """'/a /b:pkg/msg/T' or ['/a', '/b:pkg/msg/T'] -> [('/a', None), ('/b', 'pkg/msg/T')]; the keyword
+    'all' stays ('all', None)."""
     if value is None:
         return []
     items = value if isinstance(value, list | tuple) else re.split(r"[\s,]+", str(value))
@@ -95,6 +98,9 @@ def parse_topics(value) -> list[tuple[str, str | None]]:
     for item in items:
         item = str(item).strip().strip("[]'\"")
         if not item:
+            continue
+        if item == "all":
+            out.append(("all", None))
             continue
         name, _, typ = item.partition(":")
         name = name if name.startswith("/") else "/" + name
@@ -135,8 +141,9 @@ class Recorder:
             raise ValueError(f"{self.output} exists (set -p overwrite:=true to replace it)")
         if p["compression"] not in mcap_io.COMPRESSIONS:
             raise ValueError(f"compression must be one of {mcap_io.COMPRESSIONS}, got {p['compression']!r}")
-        self.wanted = parse_topics(p["topics"])
-        self.all_topics = not self.wanted
+        entries = parse_topics(p["topics"])
+        self.wanted = [e for e in entries if e[0] != "all"]
+        self.all_topics = len(self.wanted) == len(entries) == 0 or len(self.wanted) < len(entries)
         self.exclude = re.compile(p["exclude"]) if p["exclude"] else None
         self.depth = int(p["queue_depth"])
         self.flush_period = float(p["flush_period"])
@@ -340,7 +347,11 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
 
     # Own handlers: rclpy's would shut the context down at once and lose what DDS already delivered.
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # e.g. a --ros-args value that is not valid YAML
+        print(f"mgncs-recorder: error: {str(exc).splitlines()[0]}", file=sys.stderr, flush=True)
+        return 2
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     node = rclpy.create_node("mgncs_recorder")
