@@ -1,7 +1,8 @@
 """Stability regions in the (reporting period h, delay τ) plane and their critical values.
 
-Built on `analysis.ncs.NcsEvaluator` (any object with `rho(h, tau)`, `rho_row(h, taus)`,
-`eigvals(h, tau)` and a counter `n_eig_evals` works). A grid gives the verdicts; the boundary is then
+Built on `analysis.ncs.NcsEvaluator` (any object with `rho(h, tau)`, `rho_row(h, taus)` and a counter
+`n_eig_evals` works; `rho_grid` is used when present, `eigvals` by the eigenvalue trajectories).
+A grid gives the verdicts; the boundary is then
 refined by root-finding on ρ(h, τ) − 1 = 0 (brentq) between grid neighbours of differing verdict, not by a
 finer grid. Grid values are reused as bracket end values, so refinement costs only the extra points.
 
@@ -203,7 +204,10 @@ def compute_region(
     boundary, h_max_at_tau0, tip, lower-boundary flag and critical point (see the module docstring).
 
     τ is absolute (s), or the ratio τ/h when relative=True. A progress bar (tqdm if installed, else a
-    counter on stderr) is shown when progress=True and the grid has at least 1000 points."""
+    counter on stderr) is shown when progress=True and the grid has at least 1000 points.
+
+    Cost: one eigenvalue problem of size n + q + d·m per point, d = ⌈τ/h⌉ — absolute-τ grids that reach
+    far beyond small h (d in the tens) are much slower than τ ≤ h grids."""
     hs, ts = _validate_grid(h_values, tau_values, relative)
     tau_s = hs[:, None] * ts[None, :] if relative else np.broadcast_to(ts, (hs.size, ts.size)).copy()
     bar = _Progress(hs.size, "region", progress and hs.size * ts.size >= 1000)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import scipy.io
+
 from analysis.model_io import (
     InvalidTimingError,
     MissingFieldError,

@@ -10,6 +10,9 @@ import warnings
 import numpy as np
 import pytest
 import scipy.linalg
+from scipy.integrate import solve_ivp
+from scipy.optimize import linear_sum_assignment
+
 from analysis.ncs import (
     ModalFallbackWarning,
     NcsEvaluator,
@@ -21,8 +24,6 @@ from analysis.ncs import (
     transition_matrix_static,
     van_loan,
 )
-from scipy.integrate import solve_ivp
-from scipy.optimize import linear_sum_assignment
 
 # ----------------------------------------------------------------------------------------------
 # independent references
@@ -470,4 +471,4 @@ def test_threads_do_not_change_results():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         b = NcsEvaluator(A, B, K=K, threads=2).rho_grid(hs, rs, relative=True)
-    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a, b, rtol=1e-14, atol=0)

@@ -17,6 +17,7 @@ import sys
 import numpy as np
 import pytest
 import scipy.linalg
+
 from analysis.ncs import NcsEvaluator, spectral_radius, transition_matrix_static
 from analysis.region import (
     compute_region,
