@@ -455,6 +455,11 @@ class GainsSweepResult:
     mark_point: tuple[float, float] | None = None  # (h_s, tau_s) checked under every multiplier
     rho_at_mark_point: list[float] = field(default_factory=list)
 
+    @property
+    def rho_mark(self) -> list[float]:
+        """Alias of rho_at_mark_point."""
+        return self.rho_at_mark_point
+
 
 def gains_sweep(
     make_evaluator: Callable[[float], object],
