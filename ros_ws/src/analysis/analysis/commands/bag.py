@@ -345,14 +345,17 @@ def collect(path, allow_truncated: bool = False) -> dict:
             "loss_notices": {leg: dict(v) for leg, v in notices.items()}}
 
 
-def application_time(entries: list[tuple[float, bool, str]]) -> float:
-    """When a command took effect: the plant's achieved application time (a Setpoint on a topic named
-    .../applied) if recorded, else the LC's (the earliest non-fallback Setpoint for that sample)."""
-    good = [(a, topic) for a, fb, topic in entries if math.isfinite(a) and not fb]
-    plant = [a for a, topic in good if topic.rstrip("/").endswith("applied")]
-    if plant:
-        return min(plant)
-    return min((a for a, _ in good), default=math.nan)
+def _is_plant_applied(topic: str) -> bool:
+    return topic.rstrip("/").endswith("applied")
+
+
+def application_time(entries: list[tuple[float, bool, str]], plant_recorded: bool) -> float:
+    """When a command took effect: with the plant's achieved application times recorded (Setpoints on a
+    topic named .../applied) only those count (a command the plant never applied has none); else the
+    LC's (the earliest non-fallback Setpoint for that sample)."""
+    good = [a for a, fb, topic in entries if math.isfinite(a) and not fb
+            and (_is_plant_applied(topic) or not plant_recorded)]
+    return min(good, default=math.nan)
 
 
 def analyse(data: dict) -> tuple[dict, list[dict]]:
@@ -399,6 +402,7 @@ def analyse(data: dict) -> tuple[dict, list[dict]]:
     all_k = sorted(sample_time)
     down_net, total, mgc = [], [], []
     loss_cmd: dict[str, dict] = {}
+    plant_recorded = any(_is_plant_applied(topic) for v in setp.values() for _, _, topic in v)
     by_target: dict[str, list[tuple[int, _Merged]]] = defaultdict(list)
     for (tgt, k), rec in cmds.items():
         by_target[tgt].append((k, rec))
@@ -413,7 +417,7 @@ def analyse(data: dict) -> tuple[dict, list[dict]]:
             sampled = t["sampled_time_s"] if math.isfinite(t["sampled_time_s"]) else sample_time.get(k, math.nan)
             applied = t["applied_time_s"]
             if not math.isfinite(applied):
-                applied = application_time(setp.get((tgt, k), []))
+                applied = application_time(setp.get((tgt, k), []), plant_recorded)
             down_net.append(t["delivered_time_s"] - t["sent_time_s"])
             total.append(applied - sampled)
             latest_in = [meas[(s, k)].times["delivered_time_s"] for s in by_source if (s, k) in meas]
