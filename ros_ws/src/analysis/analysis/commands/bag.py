@@ -71,6 +71,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--case", default="ieee13_microgrid", help="case of the stability analysis (default %(default)s)")
     p.add_argument("--controller", choices=["exact", "paper"], default="exact")
+    p.add_argument("--loads", default=None, help="switchable loads served in the analysed operating point, "
+                   "e.g. '671,675' (default: the case's base topology)")
     p.add_argument("--h", default=None, help="region grid START:STOP:N in s (default 0.02:max(1, 1.5 h):25)")
     p.add_argument("--tau", default=None, help="region grid START:STOP:N in s (default 0:max(0.6, 1.5 tau99):31)")
     p.add_argument("--no-region", action="store_true", help="skip the region grid (rho at the point is still given)")
@@ -611,8 +613,9 @@ def cmd_report(args) -> int:
     point = None
     if h is not None and t50 is not None and h > 0:
         from ..microgrid_ncs import build_microgrid_ncs
+        from .plant import parse_loads
 
-        mg = build_microgrid_ncs(args.case)
+        mg = build_microgrid_ncs(args.case, parse_loads(args.loads))
         ev = mg.evaluator(args.controller)
         r50, r99 = float(ev.rho(h, max(t50, 0.0))), float(ev.rho(h, max(t99, 0.0)))
         point = {"h_s": h, "tau_source": tau_key, "tau_p50_s": t50, "tau_p99_s": t99,
