@@ -37,8 +37,8 @@ def test_simulate_command_verdicts_follow_the_analyser(tmp_path):
     import yaml
 
     ev = build_microgrid_ncs().evaluator("exact")
-    h = 0.2
-    taus = np.linspace(0.0, 0.2, 81)
+    h = 0.3
+    taus = np.linspace(0.0, 0.6, 121)
     rho = ev.rho_row(h, taus)
     stable_tau = float(taus[np.argmin(rho)])
     unstable_tau = float(taus[np.argmax(rho)])

@@ -4,7 +4,9 @@
 # sim_plant/data/IEEE13Nodeckt.dss (OpenDSS) by sim_plant/feeder_dss.py; the test
 # tests/unit/test_case_traceability.py recomputes each one. Units are carried by the field names
 # (r_ohm, p_kw, t_s ...). A value may also be written as a string with its unit ("2.2 MVA").
-# Dynamic parameters: typical values, sources given beside each block (docs/plant_model.md).
+# Dynamic parameters: typical values, sources given beside each block (docs/plant_model.md); the
+# genset time constants were calibrated within published ranges against the paper's region
+# features (docs/calibration.md).
 name: ieee13_microgrid
 description: >-
   Modified IEEE 13-node feeder, islanded: three synchronous generators (G_a 2200 kVA at 684,
@@ -61,20 +63,20 @@ capacitors:
 # compensation: 4 states (vm, vr, rf, efd). Governor: PSAT turbine governor type I, 3 states.
 machine_defaults: &machine
   model: two_axis
-  h_s: 3.0             # inertia constant (engine/gas-turbine gensets: 2-4 s)
+  h_s: 4.2             # inertia constant (Kundur: thermal/gas-turbine units 2.5-6 s)
   d_pu: 2.0            # damping (pu torque / pu speed)
   ra_pu: 0.005
   xd_pu: 1.8
   xq_pu: 1.7
   xd1_pu: 0.30
   xq1_pu: 0.55
-  td01_s: 5.0
+  td01_s: 9.0          # Kundur Table 4.2: 3-10 s (round rotor)
   tq01_s: 0.6
 avr_defaults: &avr
   tr_s: 0.02
   ka: 50.0
   ta_s: 0.05
-  kf: 0.06
+  kf: 0.10             # IEEE Std 421.5 DC1A sample data
   tf_s: 1.0
   ke: 1.0
   te_s: 0.4
@@ -85,10 +87,10 @@ avr_defaults: &avr
   kv_droop_pu: 0.05    # reactive droop K_V (paper Eq. 1): vm measures V + K_V * Q
 governor_defaults: &gov
   r_pu: 0.05           # speed droop K_f (paper Eq. 1), pu speed per pu power
-  ts_s: 0.05           # fast electronic governor and fuel actuator of an engine genset
+  ts_s: 0.02           # electric fuel actuator: faster than the 0.05-0.4 s of PSAT/ANDES examples (docs/calibration.md)
   tc_s: 0.2
-  t3_s: 0.1
-  t4_s: 0.05
+  t3_s: 0.2            # = tc: neutral transient-gain block
+  t4_s: 0.1            # = t5: no reheater in a gas-turbine or engine genset
   t5_s: 0.1
   p_min_pu: 0.0
   p_max_pu: 1.1
@@ -97,7 +99,7 @@ generators:
   - {name: G2, label: G_b, bus: "680", s_kva: 3000, machine: *machine, avr: *avr, governor: *gov}
   - {name: G3, label: G_c, bus: "675", s_kva: 1500, machine: *machine, avr: *avr, governor: *gov}
 # PCC frequency measurement (PSAT/ANDES bus-frequency block: washout of the bus angle + lag).
-pcc_frequency: {tf_s: 0.05, tw_s: 0.02}
+pcc_frequency: {tf_s: 0.01, tw_s: 0.02}   # about 2 cycles in all (docs/calibration.md)
 # Low-voltage behaviour of constant-power and constant-current loads (as PSAT/ANDES do): below
 # this voltage they turn into constant impedance so that faults stay solvable.
 load_low_voltage_pu: 0.7
