@@ -90,6 +90,7 @@ class SampleLog:
     commands_delivered_s: dict[str, float | None] = field(default_factory=dict)
     applied_s: dict[str, float] = field(default_factory=dict)
     h_s: float = 0.0
+    values: dict[str, tuple] = field(default_factory=dict)  # what each reporter sampled
 
 
 @dataclass
@@ -122,7 +123,8 @@ class HybridSimulation:
         self.sources = ["PCC", *self.gens]
         self.link = CyberLink(scenario.phases[0].link, self.sources)
         self.mgc = MicrogridController(params, scenario.phases[0].h_s)
-        self.lcs = {g: LocalController(params, g, scenario.lc_timeout_s) for g in self.gens}
+        self.lcs = {g: LocalController(params, g, scenario.lc_timeout_s, scenario.phases[0].h_s)
+                    for g in self.gens}
         self._heap: list = []
         self._seq = 0
         self.samples: dict[int, SampleLog] = {}
@@ -182,6 +184,8 @@ class HybridSimulation:
             self.link.reconfigure("up", ph.link.up)
             self.link.reconfigure("down", ph.link.down)
         self.mgc.set_period(ph.h_s)
+        for lc in self.lcs.values():
+            lc.set_period(ph.h_s)
         self._push(t, "sample", (self._phase_gen, ph.start_s, 0, ph.h_s))
 
     def _on_sample(self, t: float, payload) -> None:
@@ -197,7 +201,7 @@ class HybridSimulation:
         values = {"PCC": (float(y[0]), float(y[1]))}
         for i, g in enumerate(self.gens):
             values[g] = (float(y[2 + i]), float(y[2 + ng + i]))
-        log = SampleLog(k, t, h_s=h)
+        log = SampleLog(k, t, h_s=h, values=values)
         self.samples[k] = log
         for src in self.sources:
             t_del = self.link.up[src].transit(t)
@@ -252,7 +256,8 @@ class HybridSimulation:
         if self.link.config.reorder == "drop_stale" and cmd.sample_index <= lc.last_sample_index:
             self.counters["stale_commands"] += 1
             return
-        w, v = lc.apply(cmd, t)
+        # the LC's own Q in the sample the command was computed from (local, no network)
+        w, v = lc.apply(cmd, t, self.samples[cmd.sample_index].values[cmd.generator][1])
         i = self.gens.index(cmd.generator)
         self._u = self._u.copy()
         self._u[i], self._u[len(self.gens) + i] = w, v
@@ -323,7 +328,7 @@ def lifted_reference(lin, params: ControlParams, h_s: float, tau_s: float, k_max
     M = transition_matrix_dynamic(lin.A, lin.B, lin.C, Ac, Bc, Cc, Dc, h_s, tau_s)
     n = lin.A.shape[0]
     z = np.zeros(M.shape[0])
-    z[n:n + 2] = xi0  # lifted state [x; xi; u_(k-1); ...]
+    z[n:n + len(xi0)] = xi0  # lifted state [x; xi; u_(k-1); ...]
     out = [z[:n].copy()]
     for _ in range(k_max):
         z = M @ z

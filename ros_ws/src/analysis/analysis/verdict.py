@@ -26,7 +26,7 @@ class VerdictRule:
     sigma_tol_per_s: float = 2e-3
     growth_ratio: float = 2.0
     floor_pu: float = 1e-6
-    sustained_pu: float = 0.01
+    sustained_pu: float = 1e-3  # the regulation band of the scenarios
 
 
 def growth_verdict(t: np.ndarray, f: np.ndarray, v: np.ndarray, t0: float, diverged_at_s: float | None = None,

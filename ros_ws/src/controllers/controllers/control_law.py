@@ -10,8 +10,13 @@ P and Q (p.u., system base):
         I_f[k] = I_f[k-1] + K_I,f * h * e_f[k];  delta_f[k] = I_f[k] + K_P,f * e_f[k]
         (likewise for the voltage), P_des,i = W_i * sum_j P_j,  Q_des,i = W_i * sum_j Q_j (Eq. 11)
   LC_i  omega_ref,i = f'_op + K_f,i * P_des,i,   v_ref,i = V'_op,i + K_V,i * Q_des,i     (Eq. 2)
-        with f'_op = f_op + delta_f, V'_op,i = V_op,i + delta_v, P_des,i and Q_des,i on the
+        with f'_op = f_op + delta_f, V'_op,i = V_op,i + delta_v + S_i, P_des,i and Q_des,i on the
         machine's own rating, K_f = the governor droop R and K_V = the AVR's reactive droop.
+        S_i[k] = S_i[k-1] + K_sh * h * (Q_des,i - Q_i[k]) is the LC's reactive-sharing trim: the
+        frequency is common to all machines, so droop alone shares P exactly, but the terminal
+        voltages differ, so droop alone leaves Q shared unevenly (by (V'_op - V_t,i) / K_V).
+        The trims sum to zero by construction (sum_i Q_des,i = sum_i Q_i) and do not fight the
+        PCC voltage regulation.
 The operating references f_op and V_op,i are calibrated once from the initial operating point so
 that it is an equilibrium of the closed loop (a commissioning step: it absorbs the stator losses
 and each generator's own terminal voltage).
@@ -35,6 +40,7 @@ class ControlParams:
     ki_f: float
     kp_v: float
     ki_v: float
+    sharing_ki_per_s: float = 0.02  # K_sh, reactive-sharing trim of the LCs (machine pu V per pu Q per s)
     f_op_pu: float = 1.0         # PCC targets
     v_pcc_op_pu: float = 1.0
     # LC calibration: reference at zero command, per generator (machine base).
@@ -119,26 +125,39 @@ class MicrogridController:
 
 
 class LocalController:
-    """An LC: the MGC's command to governor and AVR references by droop (paper Eq. 2)."""
+    """An LC: the MGC's command to governor and AVR references by droop (paper Eq. 2), with the
+    reactive-sharing trim updated from the LC's own sample of Q for that command."""
 
-    def __init__(self, params: ControlParams, generator: str, command_timeout_s: float = float("inf")):
+    def __init__(self, params: ControlParams, generator: str, command_timeout_s: float = float("inf"),
+                 h_s: float = 1.0):
         if generator not in params.generators:
             raise ValueError(f"generator {generator!r} is not one of {params.generators}")
         self.params, self.generator = params, generator
         self.i = params.generators.index(generator)
         self.command_timeout_s = command_timeout_s
+        self.h_s = float(h_s)
+        self.q_trim = 0.0
         self.references = (float(params.omega_ref0_pu[self.i]), float(params.v_ref0_pu[self.i]))
         self.last_command_time_s: float | None = None
         self.last_sample_index = -1
         self.fallback = False
 
-    def apply(self, cmd: Command, t_s: float) -> tuple[float, float]:
-        """References (omega_ref, v_ref) in p.u. after command ``cmd`` takes effect at ``t_s``."""
+    def set_period(self, h_s: float) -> None:
+        if not h_s > 0:
+            raise ValueError(f"h_s must be > 0, got {h_s!r}")
+        self.h_s = float(h_s)
+
+    def apply(self, cmd: Command, t_s: float, q_meas_pu: float | None = None) -> tuple[float, float]:
+        """References (omega_ref, v_ref) in p.u. after command ``cmd`` takes effect at ``t_s``.
+        ``q_meas_pu`` is this generator's Q (system base) in the sample the command was computed
+        from; with it the sharing trim is updated (once per command)."""
         p, i = self.params, self.i
+        if q_meas_pu is not None:
+            self.q_trim += p.sharing_ki_per_s * self.h_s * (cmd.q_des_pu - q_meas_pu) / p.s_ratio[i]
         dp_machine = (cmd.p_des_pu - p.p_des0_pu[i]) / p.s_ratio[i]
         dq_machine = (cmd.q_des_pu - p.q_des0_pu[i]) / p.s_ratio[i]
         omega_ref = p.omega_ref0_pu[i] + cmd.delta_f_pu + p.droop_f_pu[i] * dp_machine
-        v_ref = p.v_ref0_pu[i] + cmd.delta_v_pu + p.droop_v_pu[i] * dq_machine
+        v_ref = p.v_ref0_pu[i] + cmd.delta_v_pu + p.droop_v_pu[i] * dq_machine + self.q_trim
         self.references = (float(omega_ref), float(v_ref))
         self.last_command_time_s = t_s
         self.last_sample_index = cmd.sample_index
@@ -154,41 +173,54 @@ class LocalController:
         return self.fallback
 
 
-def references_from_commands(lcs: list[LocalController], cmds: list[Command], t_s: float) -> np.ndarray:
+def references_from_commands(lcs: list[LocalController], cmds: list[Command], t_s: float,
+                             q_meas_pu=None) -> np.ndarray:
     """Plant input vector u = [omega_ref of each generator, v_ref of each generator]."""
-    refs = [lc.apply(c, t_s) for lc, c in zip(lcs, cmds, strict=True)]
+    qs = [None] * len(lcs) if q_meas_pu is None else list(q_meas_pu)
+    refs = [lc.apply(c, t_s, q) for lc, c, q in zip(lcs, cmds, qs, strict=True)]
     return np.array([r[0] for r in refs] + [r[1] for r in refs])
 
 
 def discrete_state_space(params: ControlParams, h_s: float):
     """(Ac, Bc, Cc, Dc) of MGC + LCs as a discrete LTI map from the sampled output deviations
     y = [f_pcc, v_pcc, P_1.., Q_1..] to input deviations u = [omega_ref.., v_ref..]:
-    xi[k+1] = Ac xi[k] + Bc y[k],  u[k] = Cc xi[k] + Dc y[k], with xi the MGC's integrators as they
-    stand before sample k. Obtained by probing the code above (it is affine), so it is exact."""
+    xi[k+1] = Ac xi[k] + Bc y[k],  u[k] = Cc xi[k] + Dc y[k], with xi = [MGC integrators, LC sharing
+    trims] as they stand before sample k. Obtained by probing the code above (it is affine), so it
+    is exact. The trims conserve sum_i s_i trim_i (their updates sum to zero): that direction is
+    an eigenvalue of exactly 1 that nothing excites, so the trims are expressed in a basis of the
+    invariant subspace sum_i s_i trim_i = 0 (n_gen - 1 states)."""
     ng = params.n_gen
-    ny, nu = 2 + 2 * ng, 2 * ng
+    ny, nu, nxi = 2 + 2 * ng, 2 * ng, 2 + ng
     y_op = np.zeros(ny)  # any point will do: the map is affine
 
     def run(xi, dy):
         mgc = MicrogridController(params, h_s)
-        mgc.state = xi
+        mgc.state = xi[:2]
+        lcs = [LocalController(params, g, h_s=h_s) for g in params.generators]
+        for lc, trim in zip(lcs, xi[2:], strict=True):
+            lc.q_trim = trim
         y = y_op + dy
         cmds = mgc.step(0, y[0], y[1], y[2:2 + ng], y[2 + ng:])
-        lcs = [LocalController(params, g) for g in params.generators]
-        u = references_from_commands(lcs, cmds, 0.0)
-        return mgc.state, u
+        u = references_from_commands(lcs, cmds, 0.0, q_meas_pu=y[2 + ng:])
+        return np.concatenate([mgc.state, [lc.q_trim for lc in lcs]]), u
 
-    xi0, u0 = run(np.zeros(2), np.zeros(ny))
-    Ac, Cc = np.zeros((2, 2)), np.zeros((nu, 2))
-    Bc, Dc = np.zeros((2, ny)), np.zeros((nu, ny))
-    for j in range(2):
-        e = np.zeros(2)
+    xi0, u0 = run(np.zeros(nxi), np.zeros(ny))
+    Ac, Cc = np.zeros((nxi, nxi)), np.zeros((nu, nxi))
+    Bc, Dc = np.zeros((nxi, ny)), np.zeros((nu, ny))
+    for j in range(nxi):
+        e = np.zeros(nxi)
         e[j] = 1.0
         xi1, u1 = run(e, np.zeros(ny))
         Ac[:, j], Cc[:, j] = xi1 - xi0, u1 - u0
     for j in range(ny):
         e = np.zeros(ny)
         e[j] = 1.0
-        xi1, u1 = run(np.zeros(2), e)
+        xi1, u1 = run(np.zeros(nxi), e)
         Bc[:, j], Dc[:, j] = xi1 - xi0, u1 - u0
-    return Ac, Bc, Cc, Dc
+    # Basis of the trims' invariant subspace (orthonormal null space of s^T).
+    null = np.linalg.svd(params.s_ratio[None, :])[2][1:].T
+    T = np.zeros((nxi, nxi - 1))
+    T[:2, :2] = np.eye(2)
+    T[2:, 2:] = null
+    Tp = T.T  # T has orthonormal columns
+    return Tp @ Ac @ T, Tp @ Bc, Cc @ T, Dc
