@@ -13,7 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import lu_factor, lu_solve
+from scipy.linalg import lu_factor
+from scipy.linalg.lapack import dgetrs
 
 from .errors import SimulationDiverged
 from .jacobian import complex_step_jacobian
@@ -213,7 +214,9 @@ class Simulator:
                     s.frame_angle, s.frame_speed = phi_next, speed
                     self._accept(zz, h)
                     return True
-                zz -= lu_solve(lu, r)
+                # LAPACK directly: scipy's lu_solve wrapper costs more than the solve at this size
+                dz, _ = dgetrs(lu[0], lu[1], r)
+                zz -= dz
                 self.stats.newton_iterations += 1
                 if not np.all(np.isfinite(zz)):
                     break
