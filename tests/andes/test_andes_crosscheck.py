@@ -12,11 +12,12 @@ Tolerances, from the model differences:
   i.e. V + xc Q / V plus a term in (xc P)^2, where we measure V + K_V Q; that is a 1-2 % change
   of the droop gain and moves any mode by < 1 % (measured 0.5 %, the slow AVR modes);
 - the case as is vs stock ANDES (no compensator): the droop is the difference; it moves the
-  electromechanical modes by < 0.1 % (measured 0.06 %), so frequency within 2 % and damping ratio
-  within 0.01; this still catches any per-unit slip (H or D on the wrong base moves the
-  inter-machine frequency by 20-50 %, a wrong omega_b far more);
+  electromechanical modes by < 0.1 % (see docs/andes_crosscheck.md for the measured values), so
+  frequency within 2 % and damping ratio within 0.01; this still catches H on the wrong base
+  (it moves the inter-machine frequency by 25-70 %) and a wrong omega_b; D on the wrong base is
+  caught by the like-for-like test;
 - sub-transient sensitivity (6th-order GENROU with typical T''d0, T''q0): the damper windings add
-  damping and stiffen the machines (measured: +7 % in frequency, damping 0.14 -> 0.27); frequency
+  damping and stiffen the machines (measured: +5 % in frequency, damping 0.28 -> 0.38); frequency
   within 10 % and more damping in ANDES.
 """
 
