@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "analysis.commands.simulate",
     "analysis.commands.bag",
     "analysis.commands.demo",
+    "analysis.commands.ros",
 ]
 
 

@@ -15,3 +15,6 @@ float64 omega_ref_pu       # speed / frequency reference      [pu on nominal ang
 float64 v_ref_pu           # terminal voltage reference       [pu on V_base of the generator bus]
 
 bool fallback              # true: commands timed out, the LC is in its safe local mode
+bool stale                 # true: the command was older than one already applied (reorder drop_stale): it is
+                           # not applied and omega_ref/v_ref are the unchanged references; the plant still
+                           # splits its integration at applied_time_s, as the offline simulator does

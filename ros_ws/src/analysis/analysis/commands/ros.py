@@ -1,0 +1,192 @@
+"""ROS graph subcommands: run (launcher), inject (cyber-link faults at run time), and inspection without
+ros2cli: nodes, topics, echo, param get / param set."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _domain_args(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--domain-id", type=int, default=None,
+                   help="ROS_DOMAIN_ID of the running graph (default: $ROS_DOMAIN_ID)")
+    g.add_argument("--run", metavar="DIR", default=None, help="a run directory of a running `mgncs run` "
+                   "(its domain id is read from DIR/run.json)")
+    p.add_argument("--no-isolation", action="store_true",
+                   help="do not force ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the graph (default %(default)s)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run a scenario through the ROS 2 graph (every node its own OS process)")
+    p.add_argument("scenario", help="built-in scenario name or scenario file (.yaml)")
+    p.add_argument("--out", required=True, help="run directory (created)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: deterministic, as fast as computation allows (default); realtime: paced "
+                   "to the wall clock times --rate")
+    p.add_argument("--rate", type=float, default=1.0, help="realtime: simulation seconds per wall second")
+    p.add_argument("--domain-id", type=int, default=None,
+                   help="ROS_DOMAIN_ID for the graph (default: a free one, locked host-wide)")
+    p.add_argument("--no-isolation", action="store_true", help="use $ROS_DOMAIN_ID (unless --domain-id) and do "
+                   "not restrict discovery to localhost (e.g. to reach nodes in containers)")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--no-plot", action="store_true")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("inject", help="change the cyber link of a running graph (delay, jitter, loss, blackout)")
+    p.add_argument("--leg", choices=["up", "down", "both"], default="both")
+    p.add_argument("--delay", type=float, default=None, metavar="S", help="one-way delay of the leg(s) in s")
+    p.add_argument("--jitter", type=float, default=None, metavar="S", help="extra uniform jitter in [0, S]")
+    p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability per message (0..1)")
+    p.add_argument("--blackout", type=float, default=None, metavar="S",
+                   help="lose every message on the leg(s) for S simulation seconds from now")
+    p.add_argument("--for", dest="for_s", type=float, default=None, metavar="SECONDS",
+                   help="revert delay/jitter/loss to the scenario's after SECONDS of simulation time")
+    p.add_argument("--node", default="cyber_link", help="the cyber link node (default %(default)s)")
+    _domain_args(p)
+    p.set_defaults(func=cmd_inject)
+
+    p = sub.add_parser("nodes", help="list the nodes of a running graph")
+    _domain_args(p)
+    p.set_defaults(func=cmd_nodes)
+
+    p = sub.add_parser("topics", help="list the topics of a running graph")
+    p.add_argument("-t", "--show-types", action="store_true")
+    _domain_args(p)
+    p.set_defaults(func=cmd_topics)
+
+    p = sub.add_parser("echo", help="print messages of a topic (YAML-like)")
+    p.add_argument("topic")
+    p.add_argument("-n", "--count", type=int, default=1, help="messages to print (default %(default)s)")
+    p.add_argument("--type", default=None, help="message type pkg/msg/Type (default: from the graph)")
+    _domain_args(p)
+    p.set_defaults(func=cmd_echo)
+
+    p = sub.add_parser("param", help="get or set a parameter of a running node")
+    psub = p.add_subparsers(dest="param_command", metavar="get|set")
+    psub.required = True
+    g = psub.add_parser("get", help="print parameter values")
+    g.add_argument("node")
+    g.add_argument("names", nargs="+")
+    _domain_args(g)
+    g.set_defaults(func=cmd_param_get)
+    s = psub.add_parser("set", help="set a parameter (converted to the type of its current value)")
+    s.add_argument("node")
+    s.add_argument("name")
+    s.add_argument("value")
+    _domain_args(s)
+    s.set_defaults(func=cmd_param_set)
+
+
+def cmd_run(args) -> int:
+    from ..cli import UserError
+    from ..ros.launcher import LaunchError, run_graph
+    from ..scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    try:
+        outcome = run_graph(sc, Path(args.out), clock=args.clock, rate=args.rate, domain_id=args.domain_id,
+                            isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot)
+    except LaunchError as exc:
+        raise UserError(str(exc)) from None
+    return outcome.exit_code
+
+
+def _client(args):
+    from ..cli import UserError
+    from ..ros.graph import GraphClient
+
+    domain = args.domain_id
+    if args.run:
+        try:
+            domain = int(json.loads((Path(args.run) / "run.json").read_text())["domain_id"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise UserError(f"--run {args.run}: cannot read the domain id from run.json ({exc})") from None
+    return GraphClient(domain, isolation=not args.no_isolation)
+
+
+def _guard(fn):
+    """GraphError -> one-line user error."""
+    def wrapped(args):
+        from ..cli import UserError
+        from ..ros.graph import GraphError
+
+        try:
+            return fn(args)
+        except GraphError as exc:
+            raise UserError(str(exc)) from None
+    return wrapped
+
+
+@_guard
+def cmd_inject(args) -> int:
+    from ..ros.graph import inject
+
+    with _client(args) as c:
+        ok, reason, values = inject(c, args.leg, args.delay, args.jitter, args.loss, args.blackout, args.for_s,
+                                    node=args.node, timeout=args.timeout)
+    sent = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
+    if not ok:
+        print(f"mgncs inject: refused by /{args.node.lstrip('/')}: {reason}", file=sys.stderr)
+        return 2
+    print(f"injected into /{args.node.lstrip('/')} (ROS_DOMAIN_ID {c.domain_id}): {sent}")
+    return 0
+
+
+@_guard
+def cmd_nodes(args) -> int:
+    with _client(args) as c:
+        names = c.nodes(wait_s=max(args.timeout, 1.0))
+    for n in names:
+        print(n)
+    return 0
+
+
+@_guard
+def cmd_topics(args) -> int:
+    with _client(args) as c:
+        topics = c.topics(wait_s=max(args.timeout, 1.0))
+    for t, types in topics:
+        print(f"{t} [{', '.join(types)}]" if args.show_types else t)
+    return 0
+
+
+@_guard
+def cmd_echo(args) -> int:
+    from ..cli import UserError
+
+    if args.count < 1:
+        raise UserError(f"--count must be >= 1 (got {args.count})")
+    with _client(args) as c:
+        n = c.echo(args.topic, args.count, timeout=max(args.timeout, 1.0), type_name=args.type)
+    if n < args.count:
+        print(f"mgncs echo: only {n} of {args.count} messages on {args.topic} within {args.timeout:g} s",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+@_guard
+def cmd_param_get(args) -> int:
+    with _client(args) as c:
+        vals = c.param_get(args.node, args.names, timeout=args.timeout)
+    for k, v in vals.items():
+        print(f"{k}: {v}")
+    return 0
+
+
+@_guard
+def cmd_param_set(args) -> int:
+    from ..ros.graph import parse_value
+
+    with _client(args) as c:
+        cur = c.param_get(args.node, [args.name], timeout=args.timeout)[args.name]
+        value = parse_value(args.value, cur)
+        ok, reason = c.param_set(args.node, {args.name: value}, timeout=args.timeout)
+    if not ok:
+        print(f"mgncs param set: refused by /{args.node.lstrip('/')}: {reason}", file=sys.stderr)
+        return 2
+    print(f"set {args.node}: {args.name} = {value}")
+    return 0

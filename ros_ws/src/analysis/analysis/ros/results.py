@@ -1,0 +1,132 @@
+"""A ROS run directory as analysis results: the plant's saved trajectory and the nodes' summaries
+turned into a ``HybridResult`` (the offline simulator's result type), so the same metrics, verdict
+and plots apply; plus the figures only a real graph has (achieved period, excess delay, exits)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..hybrid import HybridResult, SampleLog, _thin
+from ..scenario import Scenario, parse_scenario
+
+
+def load_run_config(run_dir: Path) -> dict:
+    return json.loads((Path(run_dir) / "run_config.json").read_text())
+
+
+def _node_json(run_dir: Path, name: str) -> dict:
+    p = Path(run_dir) / "nodes" / f"{name}.json"
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def scenario_of_run(run_dir: Path) -> Scenario:
+    raw = json.loads((Path(run_dir) / "scenario.json").read_text())
+    cfg = load_run_config(run_dir)
+    return parse_scenario(raw, source=cfg["scenario"].get("source", str(run_dir)))
+
+
+def load_trajectory(run_dir: Path, thin: bool = True) -> dict:
+    """The plant node's trajectory (every integration step; thinned to the record interval like
+    ``analysis.hybrid.run_scenario`` when ``thin``)."""
+    z = np.load(Path(run_dir) / "plant_trajectory.npz")
+    t, outs, ins = z["t_s"], z["outputs"], z["inputs"]
+    cfg = load_run_config(run_dir)
+    sc = cfg["scenario"]
+    if thin and t.size and sc["record_interval_s"] > sc["dt_s"] * 1.5:
+        keep = _thin(t, sc["record_interval_s"])
+        t, outs, ins = t[keep], outs[keep], ins[keep]
+    return {"t_s": t, "outputs": outs, "inputs": ins, "output_names": [str(x) for x in z["output_names"]],
+            "input_names": [str(x) for x in z["input_names"]], "samples": z["samples"], "applied": z["applied"],
+            "generators": [str(x) for x in z["generators"]]}
+
+
+def load_run_result(run_dir: Path) -> HybridResult:
+    run_dir = Path(run_dir)
+    cfg = load_run_config(run_dir)
+    tr = load_trajectory(run_dir)
+    plant = _node_json(run_dir, "plant")
+    mgc = _node_json(run_dir, "mgc")
+    link = _node_json(run_dir, "cyber_link")
+    gens = tr["generators"]
+    logs: dict[int, SampleLog] = {}
+    for k, t_k, h, _wall in tr["samples"]:
+        logs[int(k)] = SampleLog(int(k), float(t_k), h_s=float(h))
+    for k, t_c, complete in mgc.get("computed", []):
+        if int(k) in logs:
+            logs[int(k)].computed_s, logs[int(k)].complete = t_c, bool(complete)
+    for row in tr["applied"]:
+        k, gi, _sampled, _sched, achieved = int(row[0]), int(row[1]), row[2], row[3], row[4]
+        if k in logs:
+            logs[k].applied_s[gens[gi]] = float(achieved)
+    counters = dict(plant.get("counters", {}))
+    for key in ("stale_reports", "incomplete_samples"):
+        if key in mgc.get("counters", {}):
+            counters[key] = mgc["counters"][key]
+    counters["fallback_entries"] = sum(_node_json(run_dir, f"lc_{g}").get("fallback_entries", 0) for g in gens)
+    from sim_plant.case import load_case
+
+    case = load_case(cfg["scenario"]["case"])
+    s_ratio = np.array([g.s_kva for g in case.generators]) / case.s_base_kva
+    return HybridResult(
+        scenario=scenario_of_run(run_dir), t_s=tr["t_s"], outputs=tr["outputs"], inputs=tr["inputs"],
+        output_names=tr["output_names"], input_names=tr["input_names"], samples=[logs[k] for k in sorted(logs)],
+        link_stats=link.get("stats", {}), counters=counters, diverged=plant.get("diverged"),
+        plant_events=[(float(t), str(n)) for t, n in plant.get("plant_events", [])],
+        wall_s=float(plant.get("wall_s", 0.0)), s_ratio=s_ratio)
+
+
+def stats(a) -> dict:
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"count": 0}
+    return {"count": int(a.size), "mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()),
+            "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def ros_metrics(run_dir: Path) -> dict:
+    """What only the graph has: achieved sampling period (sim and wall), achieved delay and its excess
+    over the emulated (configured) delay, losses by reason, node summaries."""
+    run_dir = Path(run_dir)
+    cfg = load_run_config(run_dir)
+    tr = load_trajectory(run_dir, thin=False)
+    plant = _node_json(run_dir, "plant")
+    link = _node_json(run_dir, "cyber_link")
+    smp = tr["samples"]
+    rate = float(cfg["clock"].get("rate", 1.0))
+    out: dict = {"clock": cfg["clock"]["mode"], "rate": rate if cfg["clock"]["mode"] == "realtime" else None}
+    if smp.shape[0] >= 2:
+        h_sim = np.diff(smp[:, 1])
+        same_phase = np.isclose(smp[1:, 2], smp[:-1, 2])
+        out["achieved_h_s"] = stats(h_sim[same_phase])
+    sent = np.asarray(_node_json(run_dir, "pcc_reporter").get("sent", []), float).reshape(-1, 3)
+    if sent.shape[0] >= 2 and cfg["clock"]["mode"] == "realtime":
+        # The PCC reporter's send instants on the shared clock: the period the MGC actually sees.
+        out["achieved_h_sent_s"] = stats(np.diff(sent[:, 2])[np.isclose(np.diff(sent[:, 1]), np.diff(sent[:, 1])[0])])
+        out["send_lateness_s"] = stats(sent[:, 2] - sent[:, 1])
+    ap = tr["applied"]
+    if ap.shape[0]:
+        achieved = ap[:, 4] - ap[:, 2]
+        out["achieved_tau_s"] = stats(achieved)
+        out["configured_tau_s"] = stats(ap[:, 5])
+        out["excess_delay_s"] = stats(achieved - ap[:, 5])
+        out["late_application_s"] = stats(ap[:, 4] - ap[:, 3])
+    ls = link.get("stats", {})
+    out["losses"] = {"up": ls.get("up", {}).get("lost"), "down": ls.get("down", {}).get("lost"),
+                     "by_reason": link.get("lost_by_reason", {})}
+    out["injections"] = link.get("injections", [])
+    out["plant"] = {k: plant.get(k) for k in ("status", "simulated_s", "wall_s", "round_wait_s", "counters")}
+    sim_s, wall = plant.get("simulated_s") or 0.0, plant.get("wall_s") or 0.0
+    out["realtime_factor"] = sim_s / wall if wall > 0 else None
+    return out
+
+
+def finite(x) -> float | None:
+    return x if isinstance(x, float) and math.isfinite(x) else None
