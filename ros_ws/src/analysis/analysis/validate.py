@@ -24,11 +24,14 @@ from .verdict import VerdictRule, growth_verdict
 class ValidationSettings:
     case: str = "ieee13_microgrid"
     kick_pu: float = 1e-4
-    min_duration_s: float = 60.0
-    periods_per_run: float = 150.0
+    min_duration_s: float = 90.0
+    periods_per_run: float = 200.0
     tol_s: float = 1e-3
     bracket_s: float = 0.03
     dt_s: float = 0.02
+
+
+NOISE_FLOOR_PU = 1e-8
 
 
 def growth_rate(h_s: float, tau_s: float, st: ValidationSettings) -> float:
@@ -47,8 +50,22 @@ def growth_rate(h_s: float, tau_s: float, st: ValidationSettings) -> float:
     if r.diverged:
         return float("inf")
     f, v = r.outputs[:, 0], r.outputs[:, 1]
+    # Fit the envelope over the second half of the run: by then the faster modes the kick excited
+    # have died out and the slowest (the one that decides stability) is left. A response that has
+    # sunk to the solver's noise floor (~1e-9 p.u.) has decayed: fit where it was above the floor.
     rule = VerdictRule(window_s=max(5.0, 10.0 * h_s), floor_pu=0.0)
-    return growth_verdict(r.t_s, f, v, 0.0, None, rule)["sigma_per_s"]
+    full = growth_verdict(r.t_s, f, v, 0.0, None, rule)
+    peaks = np.array(full["window_peaks_pu"])
+    if peaks.size and peaks[-1] < NOISE_FLOOR_PU:
+        above = np.flatnonzero(peaks >= NOISE_FLOOR_PU)
+        if above.size >= 2:
+            return float(np.polyfit(above, np.log(peaks[above]), 1)[0] / rule.window_s)
+        return -np.inf
+    top = int(np.argmax(peaks))
+    if peaks[top] > 10.0 * peaks[0]:
+        # Grew until the limits caught it (a limit cycle has no growth left to measure).
+        return float(np.log(peaks[top] / peaks[0]) / (top * rule.window_s))
+    return growth_verdict(r.t_s, f, v, 0.5 * duration, None, rule)["sigma_per_s"]
 
 
 def analytic_crossings(evaluator, h_s: float, tau_max_s: float, n: int = 121, tol: float = 1e-6) -> list[dict]:
@@ -64,8 +81,8 @@ def analytic_crossings(evaluator, h_s: float, tau_max_s: float, n: int = 121, to
 
 
 def _bisect_task(args) -> dict:
-    h, tau_a, kind, st = args
-    lo, hi = max(0.0, tau_a - st.bracket_s), tau_a + st.bracket_s
+    h, tau_a, kind, st, bracket = args
+    lo, hi = max(0.0, tau_a - bracket), tau_a + bracket
     # Stable side: below an upper boundary, above a lower boundary.
     def unstable(t):
         return growth_rate(h, t, st) > 0.0
@@ -74,9 +91,9 @@ def _bisect_task(args) -> dict:
     expect = (False, True) if kind == "upper" else (True, False)
     runs = 2
     widen = 0
-    while (s_lo, s_hi) != expect and widen < 3:
+    while (s_lo, s_hi) != expect and widen < 3 and bracket * 2 ** (widen + 1) <= st.bracket_s * 1.001:
         widen += 1
-        lo, hi = max(0.0, tau_a - st.bracket_s * 2**widen), tau_a + st.bracket_s * 2**widen
+        lo, hi = max(0.0, tau_a - bracket * 2**widen), tau_a + bracket * 2**widen
         s_lo, s_hi = unstable(lo), unstable(hi)
         runs += 2
     if (s_lo, s_hi) != expect:
@@ -104,9 +121,13 @@ def validate_boundary(h_values, settings: ValidationSettings = ValidationSetting
     for h in h_values:
         cr = analytic_crossings(ev, float(h), tau_max_s)
         analytic.append({"h_s": float(h), "crossings": cr, "stable_at_tau0": bool(ev.rho(float(h), 0.0) < 1)})
-        for c in cr:
-            if c["tau_s"] > settings.bracket_s / 2:
-                tasks.append((float(h), c["tau_s"], c["kind"], settings))
+        taus = [c["tau_s"] for c in cr]
+        for i, c in enumerate(cr):
+            # Bracket within half the distance to the neighbouring crossings (thin notches).
+            gaps = [c["tau_s"] - taus[i - 1] if i else np.inf, taus[i + 1] - c["tau_s"] if i + 1 < len(cr) else np.inf]
+            bracket = min(settings.bracket_s, 0.45 * min(gaps), c["tau_s"])
+            if bracket > 4 * settings.tol_s:
+                tasks.append((float(h), c["tau_s"], c["kind"], settings, bracket))
     workers = workers or os.cpu_count() or 1
     results = []
     with ProcessPoolExecutor(max_workers=workers) as pool:

@@ -11,7 +11,7 @@ def register(sub) -> None:
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("validate-boundary", help="simulated vs analytic stability boundary (bisection on tau)")
-    p.add_argument("--h", default="0.1,0.2,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.65",
+    p.add_argument("--h", default="0.1,0.2,0.3,0.4,0.45,0.52,0.55,0.6,0.65,0.7,0.75,0.8,0.85",
                    help="comma-separated reporting periods in s (default %(default)s)")
     p.add_argument("--case", default="ieee13_microgrid")
     p.add_argument("--tol", type=float, default=1e-3, help="bisection tolerance in s (default %(default)s)")
