@@ -173,21 +173,24 @@ def write_validation_outputs(res: dict, out_dir, h_grid=None, tau_grid=None, plo
         from .microgrid_ncs import build_microgrid_ncs
 
         ev = build_microgrid_ncs(res["settings"]["case"]).evaluator("exact")
-        hs = np.asarray(h_grid if h_grid is not None else np.linspace(0.02, 0.8, 60))
-        ts = np.asarray(tau_grid if tau_grid is not None else np.linspace(0.0, 0.4, 61))
+        h_top = max([r["h_s"] for r in rows] + [0.5]) * 1.08
+        t_top = max([r["tau_analytic_s"] for r in rows] + [0.3]) * 1.15
+        hs = np.asarray(h_grid if h_grid is not None else np.linspace(0.02, h_top, 80))
+        ts = np.asarray(tau_grid if tau_grid is not None else np.linspace(0.0, t_top, 81))
         rho = np.array([ev.rho_row(h, ts) for h in hs])
         fig, ax = plt.subplots(figsize=(7, 5))
         ax.contourf(hs, ts, (rho < 1).T.astype(float), levels=[0.5, 1.5], colors=["#9ecae1"])
         ax.contour(hs, ts, rho.T, levels=[1.0], colors="tab:blue", linewidths=1.2)
+        ax.plot([], [], color="tab:blue", lw=1.2, label="analytic boundary (rho = 1)")
         for kind, marker in (("lower", "v"), ("upper", "^")):
             pts = [(r["h_s"], r["tau_sim_s"]) for r in rows if r["kind"] == kind and r["tau_sim_s"] is not None]
             if pts:
                 a = np.array(pts)
-                ax.plot(a[:, 0], a[:, 1], marker, color="tab:red", ms=6, ls=":", label=f"simulated {kind} boundary")
+                ax.plot(a[:, 0], a[:, 1], marker, color="tab:red", ms=6, ls="none", label=f"simulated {kind} boundary")
         ax.set_xlabel("reporting period h (s)")
         ax.set_ylabel("communication delay tau (s)")
         ax.set_title(f"Stability region (shaded: analytic, exact controller)\n{res['model']}", fontsize=10)
-        ax.legend(loc="upper left", fontsize=8)
+        ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         paths["plot"] = out / "boundary_validation.png"
