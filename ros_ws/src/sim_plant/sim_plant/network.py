@@ -90,22 +90,26 @@ class LoadSet:
 
     def scale(self, v2):
         """Power multiplier s(V) for each load; v2 = |V|^2 at the load bus (shape (L,) or (L,K))."""
-        vm = np.sqrt(v2)
+        return self._admittance_factor(v2) * v2
+
+    def _admittance_factor(self, v2):
+        """s(V) / |V|^2: the current is this times conj(S0) V, with no division by a voltage that
+        may be zero (a de-energised island)."""
         e = self.exponent.reshape((-1,) + (1,) * (np.ndim(v2) - 1))
-        normal = vm**e
+        low = np.real(v2) < self.v_low_pu**2
         # Below v_low every load becomes constant impedance, continuous at v_low.
-        low = (self.v_low_pu**e) * v2 / self.v_low_pu**2
-        return np.where(np.real(vm) < self.v_low_pu, low, normal)
+        v2_safe = np.where(low, 1.0, v2)
+        normal = v2_safe ** (0.5 * e - 1.0)
+        return np.where(low, self.v_low_pu ** (e - 2.0) + 0.0 * v2, normal)
 
     def currents(self, vr, vi, on):
         """Load currents drawn at each load (Ir, Ii) for bus voltages vr, vi (shape (N,) or (N,K))."""
         lvr, lvi = vr[self.bus], vi[self.bus]
-        v2 = lvr**2 + lvi**2
-        s = self.scale(v2)
+        y = self._admittance_factor(lvr**2 + lvi**2)
         shape = (-1,) + (1,) * (np.ndim(vr) - 1)
-        p = (self.p_pu * on).reshape(shape) * s
-        q = (self.q_pu * on).reshape(shape) * s
-        return (p * lvr + q * lvi) / v2, (p * lvi - q * lvr) / v2
+        p = (self.p_pu * on).reshape(shape) * y
+        q = (self.q_pu * on).reshape(shape) * y
+        return p * lvr + q * lvi, p * lvi - q * lvr
 
     def powers(self, vm, on) -> tuple[np.ndarray, np.ndarray]:
         """Real/reactive power drawn by each load at voltage magnitudes vm (per load)."""
