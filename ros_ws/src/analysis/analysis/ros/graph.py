@@ -21,6 +21,7 @@ from sim_plant.nodes.protocol import (
     TOPIC_LOSS,
     TOPIC_MGC_COMMAND,
     TOPIC_MGC_MEASUREMENT,
+    TOPIC_MGC_ROUND,
     TOPIC_SAMPLE,
     TOPIC_SETPOINT,
     TOPIC_STATE,
@@ -38,6 +39,7 @@ def recorded_topics(generators: list[str]) -> list[tuple[str, str]]:
         (TOPIC_APPLIED, MI + "Setpoint"), (TOPIC_SETPOINT, MI + "Setpoint"), (TOPIC_STEP, MI + "SyncStep"),
         (TOPIC_DONE, MI + "SyncStep"), (TOPIC_FIELD_MEASUREMENT, MI + "Measurement"),
         (TOPIC_MGC_MEASUREMENT, MI + "Measurement"), (TOPIC_MGC_COMMAND, MI + "Command"),
+        (TOPIC_MGC_ROUND, MI + "SyncStep"),
         (TOPIC_LOSS, MI + "LossNotice"), (TOPIC_LINK_STATUS, MI + "LinkStatus"), (TOPIC_EVENTS, MI + "RunEvent"),
         *[(topic_field_command(g), MI + "Command") for g in generators],
     ]
@@ -188,11 +190,14 @@ class GraphClient:
 
         type_name = type_name or self.topic_type(topic, timeout)
         cls = message_class(type_name)
-        reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                       for i in self.node.get_publishers_info_by_topic(topic))
+        # Like `ros2 topic echo`: adapt to the publishers (reliable and transient-local if they all are;
+        # then the history they keep is printed first).
+        infos = self.node.get_publishers_info_by_topic(topic)
+        reliable = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+        latched = bool(infos) and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(100, count),
                          reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                         durability=DurabilityPolicy.VOLATILE)
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
         got: list = []
         sub = self.node.create_subscription(cls, topic, got.append, qos)
         printed = 0

@@ -130,3 +130,28 @@ def ros_metrics(run_dir: Path) -> dict:
 
 def finite(x) -> float | None:
     return x if isinstance(x, float) and math.isfinite(x) else None
+
+
+def recorded_payloads(mcap_path: Path, topics: list[str]) -> dict[str, list[bytes]]:
+    """The serialized payloads (CDR) of some topics in a recording, in file order."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list[bytes]] = {t: [] for t in topics}
+    with open(mcap_path, "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages(topics=topics):
+            out[channel.topic].append(bytes(message.data))
+    return out
+
+
+def recorded_messages(mcap_path: Path, topics: list[str]) -> dict[str, list]:
+    """Messages of some topics in a recording, deserialized with the project's message classes."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    from .graph import message_class
+
+    out: dict[str, list] = {t: [] for t in topics}
+    with open(mcap_path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages(topics=topics):
+            out[channel.topic].append(deserialize_message(bytes(message.data), message_class(schema.name)))
+    return out

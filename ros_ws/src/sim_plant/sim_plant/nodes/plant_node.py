@@ -145,6 +145,7 @@ class PlantNode(GraphNode):
         self.wall_epoch_s = NAN
         self.wall_s = 0.0
         self.round_wait_s = 0.0
+        self._t_run: float | None = None
         self.round_times: list[tuple[float, float]] = []  # wall s from the step to MGC DONE, to the end
 
     # --- queue ------------------------------------------------------------------------------------
@@ -186,7 +187,7 @@ class PlantNode(GraphNode):
     def run(self) -> int:
         self.wait_ready()
         self.cpu_at_start = time.process_time()
-        t0 = time.perf_counter()
+        t0 = self._t_run = time.perf_counter()
         try:
             if self.mode == "lockstep":
                 self.loop_lockstep()
@@ -406,6 +407,8 @@ class PlantNode(GraphNode):
     def on_interrupt(self) -> None:
         if self.status == "running":
             self.status = "aborted: interrupted"
+            if self._t_run is not None:
+                self.wall_s = time.perf_counter() - self._t_run
         self.save()
 
     def save(self) -> None:

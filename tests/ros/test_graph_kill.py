@@ -1,0 +1,69 @@
+"""A node killed mid-run: the launcher names it and its exit status, and stops the others cleanly."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0): read its state
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_path):
+    out = tmp_path / "run"
+    # The 900 s restoration scenario in lockstep: far longer than the test waits.
+    proc = ros_procs.start("run", [ros_env.python, "-m", "analysis.cli", "run", "restoration", "--out", str(out),
+                                   "--domain-id", str(ros_env.domain_id), "--no-plot", "--no-record"])
+    plant_log = out / "logs" / "plant.log"
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end:
+        if plant_log.exists() and "starts" in plant_log.read_text(errors="replace"):
+            break
+        assert proc.poll() is None, ros_procs.output("run")
+        time.sleep(0.2)
+    else:
+        pytest.fail(f"the run did not start within 60 s\n{ros_procs.output('run')}")
+    time.sleep(1.0)  # mid-run
+    nodes = json.loads((out / "run.json").read_text())["nodes"]
+    pids = {name: info["pid"] for name, info in nodes.items()}
+    victim = pids["mgc"]
+    os.kill(victim, signal.SIGKILL)
+    t_kill = time.monotonic()
+    try:
+        rc = proc.wait(timeout=40)
+    except subprocess.TimeoutExpired:
+        rc = None
+    stdout, stderr = ros_procs.output("run")
+    log = f"{stdout}\n{stderr}"
+    assert rc == 1, f"launcher exit status {rc}\n{log}"
+    assert time.monotonic() - t_kill < 30, log
+    assert f"node mgc (pid {victim}) killed by SIGKILL (exit status -9)" in stdout, log
+    assert "FAILED: node mgc" in stdout, log
+    for name in pids:
+        if name == "mgc":
+            continue
+        assert f"  {name:<13} stopped (exit status 0)" in stdout, f"{name} did not stop cleanly\n{log}"
+    for name, pid in pids.items():
+        assert not _alive(pid), f"{name} (pid {pid}) is still running"
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "failed" and run["nodes"]["mgc"]["exit_status"] == -9
+    # The plant saved what it had simulated when it was stopped.
+    plant = json.loads((out / "nodes" / "plant.json").read_text())
+    assert plant["status"] == "aborted: interrupted" and plant["simulated_s"] > 0
