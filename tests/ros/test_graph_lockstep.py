@@ -97,8 +97,9 @@ def test_lockstep_run_completes_deterministic_and_equal_to_offline(ros_env, ros_
         assert summary["ros"]["plant"]["counters"]["samples"] == 140
         assert (out / "run_config.json").is_file() and (out / "scenario.json").is_file()
         assert (out / "run.json").is_file() and (out / "plant_trajectory.npz").is_file()
-        print(f"{out.name}: plant {summary['ros']['plant']['wall_s']:.2f} s wall for 60 s "
-              f"({summary['ros']['realtime_factor']:.1f}x real time), launcher {summary['ros']['launcher_wall_s']:.1f} s")
+        r = summary["ros"]
+        print(f"{out.name}: plant {r['plant']['wall_s']:.2f} s wall for 60 s ({r['realtime_factor']:.1f}x real time), "
+              f"launcher {r['launcher_wall_s']:.1f} s")
 
     # 2. the plant trajectory equals the offline simulator's at every recorded sample
     err, n = _max_error_vs_offline(sc, runs[0])
