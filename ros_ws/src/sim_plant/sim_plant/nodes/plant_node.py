@@ -55,6 +55,7 @@ from .protocol import (
 # simultaneous events run plant events first, then setpoint applications, then sampling.
 PRIO = {"plant_event": 0, "phase": 2, "command": 3, "sample": 4, "end": 9}
 PLANT_TIMES = ("plant_event", "command", "sample", "end")
+STATE_BATCH_ROWS = 50
 
 
 class RoundStalled(RuntimeError):
@@ -301,6 +302,8 @@ class PlantNode(GraphNode):
         self.counters["commands_applied"] += 1
         self.applied.append((int(sp.sample_index), i, sp.sampled_time_s, sp.applied_time_s, t, sp.configured_delay_s,
                              sp.omega_ref_pu, sp.v_ref_pu))
+        if self.mode == "lockstep":
+            return  # every setpoint takes effect exactly at its applied_time_s: /plant/setpoint says it all
         Setpoint = self.M["Setpoint"]
         self.pub_applied.publish(Setpoint(
             sample_index=sp.sample_index, generator=g, applied_time_s=float(t), sampled_time_s=sp.sampled_time_s,
@@ -338,9 +341,11 @@ class PlantNode(GraphNode):
         self.pub_step.publish(S(step_index=k, time_s=float(t), next_time_s=float(nxt), participant=PLANT, done=False,
                                 kind=S.STEP, final=final, h_s=float(h), clock_mode=self.mode, rate=self.rate,
                                 wall_epoch_s=self.wall_epoch_s))
-        # Off the critical path of the round: the clock and the trajectory rows up to t_k.
+        # Off the critical path of the round: the clock and the trajectory rows up to t_k (in batches
+        # of about STATE_BATCH_ROWS rows in lockstep: fewer, larger messages for the recorder).
         self.pub_clock.publish(M["Clock"](clock=time_msg(t)))
-        self.publish_state()
+        if self.mode == "realtime" or len(self.rows.t_s) - self._rows_published >= STATE_BATCH_ROWS:
+            self.publish_state()
         self.samples.append((k, t, h, time.time()))
         if self.mode == "lockstep":
             tw = time.perf_counter()

@@ -30,7 +30,7 @@ def lc_name(generator: str) -> str:
 TOPIC_CLOCK = "/clock"                      # rosgraph_msgs/Clock            plant -> anyone
 TOPIC_SAMPLE = "/plant/sample"              # PlantSample                    plant -> reporters (local)
 TOPIC_STATE = "/plant/state"                # PlantState                     plant -> recorder
-TOPIC_APPLIED = "/plant/applied"            # Setpoint (achieved time)       plant -> recorder
+TOPIC_APPLIED = "/plant/applied"            # Setpoint (achieved time)       plant -> recorder (realtime)
 TOPIC_SETPOINT = "/plant/setpoint"          # Setpoint                       LCs -> plant (local)
 TOPIC_STEP = "/sync/step"                   # SyncStep STEP/END              plant -> participants
 TOPIC_DONE = "/sync/done"                   # SyncStep READY/DONE/END-ack    participants -> plant
