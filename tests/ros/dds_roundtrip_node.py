@@ -42,9 +42,10 @@ def decode(spec: dict, cls):
 def main(argv: list[str]) -> int:
     role, timeout_s = argv[1], float(argv[2])
     import rclpy
-    from microgrid_interfaces.msg import Measurement
     from rclpy.executors import ExternalShutdownException
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from microgrid_interfaces.msg import Measurement
 
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                      reliability=ReliabilityPolicy.RELIABLE,

@@ -15,6 +15,8 @@ def register(sub) -> None:
     )
     p.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="smaller grids and fewer scenarios")
+    p.add_argument("--no-ros", action="store_true", help="skip the ROS 2 run (nodes as processes over DDS)")
+    p.add_argument("--scenario", default="restoration", help="scenario of the ROS 2 run (default %(default)s)")
     p.set_defaults(func=cmd_demo)
 
 
@@ -149,6 +151,26 @@ def cmd_demo(args) -> int:
         print(f"  {name}: {met['verdict']} ({res.wall_s:.1f} s wall)")
     md += ["", "Plots: `scenarios/<name>/pcc.png`, `scenarios/<name>/powers.png`.", ""]
     _ = t0
+    if not args.no_ros:
+        import subprocess
+        import sys
+
+        t0 = _step(f"ROS 2 run of {args.scenario}: every node its own process over DDS (lockstep), then the report")
+        run_dir = out / "ros_run"
+        rc = subprocess.call([sys.executable, "-m", "analysis.cli", "run", args.scenario, "--out", str(run_dir)])
+        md += ["## ROS 2 run (plant, MGC, 3 LCs, PCC reporter, cyber link, recorder as separate processes)", ""]
+        if rc != 0:
+            md += [f"`mgncs run {args.scenario}` failed with exit status {rc}; see `ros_run/logs/`.", ""]
+            print(f"  mgncs run failed with exit status {rc}", file=sys.stderr)
+        else:
+            rc = subprocess.call([sys.executable, "-m", "analysis.cli", "report", str(run_dir / "run.mcap"),
+                                  "--out", str(out / "ros_report")])
+            summary = json.loads((run_dir / "summary.json").read_text())
+            md += [f"Verdict: **{summary.get('verdict')}**. Recording `ros_run/run.mcap`; report in `ros_report/`.",
+                   "", "![pcc](ros_run/pcc.png)", ""]
+            if rc != 0:
+                md += [f"`mgncs report` failed with exit status {rc}.", ""]
+        _ = t0
     md.append(f"Total demo time {time.perf_counter() - t_all:.0f} s.")
     (out / "report.md").write_text("\n".join(md) + "\n")
     print(f"\nreport: {out / 'report.md'}")
