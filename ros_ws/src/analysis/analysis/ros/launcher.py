@@ -49,7 +49,8 @@ RECORDER_MODULE = "analysis.nodes.recorder_node"
 RECORDER = "recorder"
 CLOCK_MODES = ("lockstep", "realtime")
 
-DEFAULT_TIMEOUTS = {"startup_s": 60.0, "round_s": 60.0, "end_ack_s": 5.0, "participant_idle_s": 600.0}
+DEFAULT_TIMEOUTS = {"startup_s": 60.0, "match_s": 20.0, "round_s": 60.0, "end_ack_s": 5.0,
+                    "participant_idle_s": 600.0}
 
 
 class LaunchError(RuntimeError):
@@ -204,16 +205,12 @@ class GraphRun:
         logs = self.out / "logs"
         plan = []
         if self.record:
-            if importlib.util.find_spec(RECORDER_MODULE) is None:
-                self.log(f"mgncs run: {RECORDER_MODULE} is not installed: nothing will be recorded (no run.mcap)")
-                self.record = False
-            else:
-                from .graph import recorded_topics
+            from .graph import recorded_topics
 
-                topics = " ".join(f"{t}:{ty}" for t, ty in recorded_topics(cfg["generators"]))
-                argv = [sys.executable, "-m", RECORDER_MODULE, "--ros-args", "-p", f"output:={self.out / 'run.mcap'}",
-                        "-p", f"topics:={topics}"]
-                plan.append(NodeProc(RECORDER, argv, logs / f"{RECORDER}.log"))
+            topics = " ".join(f"{t}:{ty}" for t, ty in recorded_topics(cfg["generators"]))
+            argv = [sys.executable, "-m", RECORDER_MODULE, "--ros-args", "-p", f"output:={self.out / 'run.mcap'}",
+                    "-p", f"topics:={topics}"]
+            plan.append(NodeProc(RECORDER, argv, logs / f"{RECORDER}.log"))
         plan.append(NodeProc(LINK, self._argv(NODE_MODULES[LINK], LINK, []), logs / f"{LINK}.log"))
         plan.append(NodeProc(MGC, self._argv(NODE_MODULES[MGC], MGC, []), logs / f"{MGC}.log"))
         plan.append(NodeProc(PCC_REPORTER, self._argv(NODE_MODULES[PCC_REPORTER], PCC_REPORTER, []),
@@ -295,6 +292,10 @@ class GraphRun:
 
     def _run(self) -> RunOutcome:
         cfg = resolve_run_config(self.sc, self.clock, self.rate, self.out, self.timeouts)
+        if self.record and importlib.util.find_spec(RECORDER_MODULE) is None:
+            self.log(f"mgncs run: {RECORDER_MODULE} is not installed: nothing will be recorded (no run.mcap)")
+            self.record = False
+        cfg["recorder"] = self.record  # the nodes wait for the recorder's subscriptions before starting
         (self.out / "run_config.json").write_text(json.dumps(cfg, indent=2))
         (self.out / "scenario.json").write_text(json.dumps(self.sc.raw, indent=2, default=str))
         for stale in ("plant_trajectory.npz", "summary.json"):

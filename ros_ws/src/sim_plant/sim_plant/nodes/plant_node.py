@@ -216,11 +216,12 @@ class PlantNode(GraphNode):
                 missing = sorted(set(self.participants) - self.ready)
                 raise SystemExit(f"plant: participants not ready after {timeout:.0f} s: {', '.join(missing)}")
             self.spin_once(0.05)
-        # The reporters' subscriptions to the samples should be matched on our side too (transient-local
-        # durability would deliver anyway; this only avoids the catch-up at the start).
-        n_reporters = 1 + self.ng
-        t_match = time.monotonic() + 2.0
-        while self.pub_sample.get_subscription_count() < n_reporters and time.monotonic() < t_match:
+        # Our publishers must see every reader (the recorder's included) before the first sample.
+        t_match = time.monotonic() + self.cfg.timeout("match_s", 20.0)
+        while self.unmatched_publishers():
+            if time.monotonic() > t_match:
+                self.log.warning(f"starting with unmatched readers: {', '.join(self.unmatched_publishers())}")
+                break
             self.spin_once(0.02)
         if self.mode == "realtime":
             self.wall_epoch_s = time.time() + 0.2

@@ -48,6 +48,21 @@ def topic_field_command(generator: str) -> str:
     return f"/field/{generator}/command"
 
 
+def expected_readers(topic: str, cfg: RunConfig) -> int:
+    """Subscriptions a topic has once the whole graph is up (the recorder, if in the run, reads every
+    topic). Nodes announce READY only when their publishers see that many, so that no reader, the
+    recorder included, misses the first messages of the run."""
+    ng = len(cfg.generators)
+    graph = {TOPIC_SAMPLE: 1 + ng, TOPIC_STEP: len(cfg.participants), TOPIC_DONE: 1,
+             TOPIC_FIELD_MEASUREMENT: 1, TOPIC_MGC_MEASUREMENT: 1, TOPIC_MGC_COMMAND: 1, TOPIC_MGC_ROUND: ng,
+             TOPIC_SETPOINT: 1, TOPIC_LOSS: 1 + ng, TOPIC_CLOCK: 0, TOPIC_STATE: 0, TOPIC_APPLIED: 0,
+             TOPIC_LINK_STATUS: 0, TOPIC_EVENTS: 0}
+    graph.update({topic_field_command(g): 1 for g in cfg.generators})
+    if topic not in graph:
+        return 0
+    return graph[topic] + (1 if cfg.data.get("recorder") else 0)
+
+
 # Depth of the protocol topics' KEEP_LAST history. Reliable + transient-local: a reader that
 # matches late (start-up races, the recorder) still receives what was published before, and bursts
 # never overflow (a lockstep round publishes < 20 messages per topic).
@@ -250,6 +265,12 @@ class GraphNode:
         """Wait up to timeout_s for work and do all of it (see ``lean_spin_once``)."""
         lean_spin_once(self.node, self.executor, timeout_s)
 
+    def unmatched_publishers(self) -> list[str]:
+        """Topics whose readers are not all matched yet (see ``expected_readers``)."""
+        return [f"{p.topic_name} ({p.get_subscription_count()}/{expected_readers(p.topic_name, self.cfg)})"
+                for p in self.node.publishers
+                if p.get_subscription_count() < expected_readers(p.topic_name, self.cfg)]
+
     def write_summary(self, data: dict) -> None:
         """nodes/<name>.json in the run directory (read by the launcher)."""
         if self.output_dir is None:
@@ -383,8 +404,15 @@ class Participant(GraphNode):
     def run(self) -> int:
         S = self._SyncStep
         stall_s = self.cfg.timeout("participant_idle_s", 600.0)
+        t_match = time.monotonic() + self.cfg.timeout("match_s", 20.0)
+        matched = False
         while not self.finished:
-            if not self.started and time.monotonic() - self._last_ready >= self.READY_PERIOD_S:
+            if not matched:
+                missing = self.unmatched_publishers()
+                matched = not missing or time.monotonic() > t_match
+                if missing and matched:
+                    self.log.warning(f"starting with unmatched readers: {', '.join(missing)}")
+            if matched and not self.started and time.monotonic() - self._last_ready >= self.READY_PERIOD_S:
                 self.done_pub.publish(S(step_index=0, time_s=0.0, next_time_s=NAN, participant=self.name,
                                         done=False, kind=S.READY))
                 self._last_ready = time.monotonic()
