@@ -33,6 +33,11 @@ def register(sub) -> None:
                    "not restrict discovery to localhost (e.g. to reach nodes in containers)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--no-plot", action="store_true")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--prepare-only", action="store_true", help="write run_config.json into --out and print the "
+                   "node command lines, start nothing (nodes started elsewhere, e.g. docker/docker-compose.yml)")
+    g.add_argument("--summarise", action="store_true", help="start nothing: write summary.json and plots for "
+                   "--out, a run directory whose nodes ran elsewhere")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("inject", help="change the cyber link of a running graph (delay, jitter, loss, blackout)")
@@ -82,11 +87,25 @@ def register(sub) -> None:
 
 def cmd_run(args) -> int:
     from ..cli import UserError
-    from ..ros.launcher import LaunchError, run_graph
+    from ..ros.launcher import GraphRun, LaunchError, run_graph
     from ..scenario import load_scenario
 
     sc = load_scenario(args.scenario)
     try:
+        run = GraphRun(sc, Path(args.out), clock=args.clock, rate=args.rate, domain_id=args.domain_id,
+                       isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot)
+        if args.prepare_only:
+            import shlex
+
+            for n in run.prepare():
+                print(f"{n.name}: {shlex.join(n.argv)}")
+            print(f"wrote {Path(args.out) / 'run_config.json'}")
+            return 0
+        if args.summarise:
+            if not (Path(args.out) / "plant_trajectory.npz").exists():
+                raise UserError(f"{args.out} has no plant_trajectory.npz (did the plant run with output_dir there?)")
+            summary = run.summarise_existing()
+            return 0 if summary["ros"]["status"] in ("completed", "diverged") else 1
         outcome = run_graph(sc, Path(args.out), clock=args.clock, rate=args.rate, domain_id=args.domain_id,
                             isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot)
     except LaunchError as exc:

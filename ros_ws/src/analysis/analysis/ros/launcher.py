@@ -280,6 +280,25 @@ class GraphRun:
             while time.monotonic() < t_end and any(n.poll() is None for n in alive):
                 time.sleep(0.05)
 
+    # --- without starting anything (containers) ----------------------------------------------------
+    def prepare(self) -> list[NodeProc]:
+        """Write run_config.json and scenario.json, return the node command lines (for nodes started
+        elsewhere, e.g. one container each: docker/docker-compose.yml)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        cfg = resolve_run_config(self.sc, self.clock, self.rate, self.out, self.timeouts)
+        cfg["recorder"] = self.record
+        (self.out / "run_config.json").write_text(json.dumps(cfg, indent=2))
+        (self.out / "scenario.json").write_text(json.dumps(self.sc.raw, indent=2, default=str))
+        return self._plan(cfg)
+
+    def summarise_existing(self) -> dict:
+        """summary.json and plots of a run whose nodes ran elsewhere (their files are in the run dir)."""
+        self.domain_id = self.domain_id if self.domain_id is not None else -1
+        outcome = RunOutcome("completed", 0, self.out, self.domain_id, "nodes started outside the launcher")
+        status, message, code = self._plant_status()
+        outcome.status, outcome.message, outcome.exit_code = status, message, code
+        return self._summarise(outcome)
+
     # --- run --------------------------------------------------------------------------------------
     def run(self) -> RunOutcome:
         self.out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Container entry point: the project's environment (venv, AMENT_PREFIX_PATH, ...), then the command.
+set -euo pipefail
+# shellcheck disable=SC1091
+source /opt/mgncs/scripts/env.sh
+mkdir -p "${ROS_LOG_DIR}" "${ROS_HOME}"
+exec "$@"
