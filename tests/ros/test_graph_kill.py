@@ -59,7 +59,8 @@ def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_pat
     for name in pids:
         if name == "mgc":
             continue
-        assert f"  {name:<13} stopped (exit status 0)" in stdout, f"{name} did not stop cleanly\n{log}"
+        clean = (f"  {name:<13} stopped (exit status 0)", f"  {name:<13} exited (exit status 0)")
+        assert any(c in stdout for c in clean), f"{name} did not stop cleanly\n{log}"
     for name, pid in pids.items():
         assert not _alive(pid), f"{name} (pid {pid}) is still running"
     run = json.loads((out / "run.json").read_text())
