@@ -442,7 +442,8 @@ class GraphRun:
                      f"{self.sc.name} (ROS {self.clock}): {metrics['verdict']}", gens)
         r = metrics["ros"]
         d = metrics["verdict_detail"]
-        self.log(f"  verdict: {metrics['verdict']} ({d['reason']})")
+        partial = "" if outcome.status in ("completed", "diverged") else f" -- PARTIAL run ({outcome.status})"
+        self.log(f"  verdict: {metrics['verdict']} ({d['reason']}){partial}")
         rtf = r.get("realtime_factor")
         self.log(f"  {metrics['simulated_s']:.1f} s simulated, plant {res.wall_s:.1f} s wall"
                  f"{f' ({rtf:.1f}x real time)' if rtf else ''}, launcher {outcome.wall_s:.1f} s")

@@ -301,7 +301,10 @@ class CyberLinkNode(Participant):
                 extra_delay_s=float(extra), loss_probability=float(cfg.loss_probability), blackout=bool(blackout)))
 
     def on_end(self, msg) -> None:
-        self.publish_status()
+        try:
+            self.publish_status()
+        except Exception:  # noqa: BLE001 - stopped by a signal: the context is already shut down
+            pass
         late = sorted(self.arrival_lateness)
         self.write_summary({"report_arrival_lateness_s": {
                                 "count": len(late), "p50": late[len(late) // 2] if late else None,

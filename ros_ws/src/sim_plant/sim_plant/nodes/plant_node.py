@@ -423,10 +423,11 @@ class PlantNode(GraphNode):
         self.output_dir.mkdir(parents=True, exist_ok=True)
         r = self.rows
         ny, nu = len(self.model.output_names), len(self.model.input_names)
+        n = min(len(r.t_s), len(r.outputs), len(r.inputs))  # a signal may stop a step half recorded
         tmp = self.output_dir / "plant_trajectory.tmp.npz"
-        np.savez(tmp, t_s=np.asarray(r.t_s, float),
-                 outputs=np.asarray(r.outputs, float).reshape(-1, ny),
-                 inputs=np.asarray(r.inputs, float).reshape(-1, nu),
+        np.savez(tmp, t_s=np.asarray(r.t_s[:n], float),
+                 outputs=np.asarray(r.outputs[:n], float).reshape(-1, ny),
+                 inputs=np.asarray(r.inputs[:n], float).reshape(-1, nu),
                  output_names=np.array(self.model.output_names), input_names=np.array(self.model.input_names),
                  samples=np.asarray(self.samples, float).reshape(-1, 4),
                  applied=np.asarray(self.applied, float).reshape(-1, 8),
