@@ -122,9 +122,11 @@ class GraphClient:
     def close(self) -> None:
         try:
             self.executor.remove_node(self.node)
+            self.executor.shutdown(timeout_sec=0.0)
             self.node.destroy_node()
         finally:
             self.rclpy.try_shutdown(context=self.context)
+            self.executor = None  # its finaliser must not run after the context is gone
 
     def __enter__(self):
         return self
@@ -146,8 +148,9 @@ class GraphClient:
         return True
 
     # --- graph ------------------------------------------------------------------------------------
-    def _settle(self, fn, min_s: float = 0.6, max_s: float = 3.0):
-        """Discovery is asynchronous: read ``fn`` until it has not changed for a while."""
+    def _settle(self, fn, min_s: float = 1.5, max_s: float = 5.0):
+        """Discovery is asynchronous (and comes in bursts): read ``fn`` until it has not changed for
+        a second, at least ``min_s`` and at most ``max_s`` after start."""
         t0 = time.monotonic()
         last, since = None, t0
         while True:
@@ -156,10 +159,10 @@ class GraphClient:
             now = time.monotonic()
             if cur != last:
                 last, since = cur, now
-            if now - t0 >= min_s and (now - since >= 0.5 or now - t0 >= max_s):
+            if now - t0 >= min_s and (now - since >= 1.0 or now - t0 >= max_s):
                 return cur
 
-    def nodes(self, wait_s: float = 3.0) -> list[str]:
+    def nodes(self, wait_s: float = 5.0) -> list[str]:
         me = self.node.get_name()
 
         def fn():
@@ -167,7 +170,7 @@ class GraphClient:
                           if n != me)
         return self._settle(fn, max_s=wait_s)
 
-    def topics(self, wait_s: float = 3.0) -> list[tuple[str, list[str]]]:
+    def topics(self, wait_s: float = 5.0) -> list[tuple[str, list[str]]]:
         return self._settle(lambda: sorted((t, sorted(ty)) for t, ty in self.node.get_topic_names_and_types()),
                             max_s=wait_s)
 
