@@ -74,7 +74,9 @@ def _inject(ros_env, ros_procs, name: str, *args: str) -> tuple[int, str, str]:
 
 def test_injected_delay_destabilises_and_removing_it_restores(ros_env, ros_procs, tmp_path, capsys):
     h, tau_bad, rho0, rho_bad = _choose_cyber_values()
-    kick_at, duration, rate = 40.0, 120.0, 6.0
+    # rate 4: the real latency of a busy host, scaled by the rate, adds to every delay; much faster and
+    # it could push the injected loop from slowly to violently unstable
+    kick_at, duration, rate = 40.0, 120.0, 4.0
     scenario = {
         "name": "inject_delay", "description": "no delay; a delay is injected at run time", "duration_s": duration,
         "seed": 11, "cyber": {"h_s": h, "up": {"delay_s": 0.0}, "down": {"delay_s": 0.0}},
@@ -119,7 +121,7 @@ def test_injected_delay_destabilises_and_removing_it_restores(ros_env, ros_procs
     ap = tr["applied"]
     achieved = ap[:, 4] - ap[:, 2]
     inside = (ap[:, 2] > t_on + 1) & (ap[:, 2] < t_off - 1)
-    # (no upper bound: at rate 6 on a busy 2-core host the real latency, scaled by the rate, adds
+    # (no upper bound: at rate 4 on a busy 2-core host the real latency, scaled by the rate, adds
     # several hundred ms; the emulated part is what is checked)
     during_median = np.median(achieved[inside])
     after_median = np.median(achieved[ap[:, 2] > t_off + 1])
