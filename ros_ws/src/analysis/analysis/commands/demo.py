@@ -98,6 +98,7 @@ def cmd_demo(args) -> int:
         write_region_outputs(r, out / f"region_{ctl}")
         s = json.loads((out / f"region_{ctl}" / "summary.json").read_text())
         d04, d06 = ev.dominant(0.4, 0.0), ev.dominant(0.6, 0.0)
+        cp = s.get("critical_point") or {}
         md += [
             f"### {ctl} controller",
             "",
@@ -110,7 +111,9 @@ def cmd_demo(args) -> int:
             f"- dominant eigenvalue at (0.4 s, 0): {d04.real:.4f}{d04.imag:+.4f}j "
             f"(|.| = {abs(d04):.4f}; paper 0.9570); "
             f"at (0.6 s, 0): {d06.real:.4f}{d06.imag:+.4f}j (|.| = {abs(d06):.4f}; paper -1.2676)",
-            f"- critical design point (margin 10 %): {s.get('critical_point')}",
+            f"- critical design point (paper's rule, 10 % margin): h = {cp.get('h_s', float('nan')):.3f} s, "
+            f"tau = {cp.get('tau_s', float('nan')):.3f} s; "
+            f"rho at the paper's design point (0.43 s, 0.31 s) = {ev.rho(0.43, 0.31):.4f}",
             "",
         ]
         print(f"  {ctl}: h_max(tau=0) = {s['h_max_at_tau0_s']:.4f} s")
