@@ -18,74 +18,20 @@ Usage::
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import importlib
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
+# One implementation of the host-wide domain locks, shared with the launcher (`mgncs run`).
+from analysis.ros.domain import DOMAIN_MAX, DOMAIN_MIN, acquire_domain_id, release_domain_id
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
-DOMAIN_MIN, DOMAIN_MAX = 1, 101  # ids whose Fast DDS ports are safe on Linux; 0 is left to users
-LOCK_DIR = Path(tempfile.gettempdir()) / "mgncs-ros-domains"
-
-_cursor: list[int] = []  # next offset to try; ids are handed out round-robin
-_held: dict[int, int] = {}  # domain id -> fd holding its lock (this process)
-
-
-def _domain_base() -> int:
-    """Start of this run's search: MGNCS_ROS_DOMAIN_BASE (set per run by scripts/test.sh) or pid."""
-    raw = os.environ.get("MGNCS_ROS_DOMAIN_BASE", "")
-    try:
-        return int(raw)
-    except ValueError:
-        return os.getpid()
-
-
-def acquire_domain_id() -> int:
-    """Lock and return a free ROS domain id; release it with ``release_domain_id``."""
-    LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    try:
-        LOCK_DIR.chmod(0o1777)  # shared by every user's runs on this host
-    except PermissionError:
-        pass
-    n = DOMAIN_MAX - DOMAIN_MIN + 1
-    if not _cursor:
-        _cursor.append(_domain_base() % n)
-    start = _cursor[0]
-    for i in range(n):
-        offset = (start + i) % n
-        domain = DOMAIN_MIN + offset
-        if domain in _held:
-            continue
-        fd = os.open(LOCK_DIR / f"{domain}.lock", os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            os.close(fd)
-            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                continue
-            raise
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        _held[domain] = fd
-        # Continue after this id next time: within a run no id comes back before all 101 were
-        # used, even when other runs hold some of them.
-        _cursor[0] = (offset + 1) % n
-        return domain
-    raise RuntimeError(f"all ROS domain ids {DOMAIN_MIN}..{DOMAIN_MAX} are locked in {LOCK_DIR}")
-
-
-def release_domain_id(domain: int) -> None:
-    fd = _held.pop(domain, None)
-    if fd is not None:
-        os.close(fd)  # closing drops the flock
 
 
 def venv_python() -> str:
