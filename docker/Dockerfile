@@ -6,7 +6,7 @@
 #   * Python packages come from a local wheelhouse (docker/make-wheelhouse.sh: pip download/wheel on a
 #     host that can reach PyPI, once), installed with --no-index.
 # Build from the repository root:
-#   docker build -f docker/Dockerfile -t mgncs/node:latest .
+#   docker/build-image.sh            (stages the context: sources + wheelhouse, not the host .venv)
 ARG BASE_IMAGE=mgncs/debian-bookworm:base
 FROM ${BASE_IMAGE}
 

@@ -43,7 +43,8 @@ def test_compose_services_match_the_launcher(tmp_path):
         if module == NODE_MODULES["lc"]:
             g = name.split("_", 1)[1]
             assert f"generator:={g}" in cmd
-        assert svc["networks"] == ["mgncs"]
+        addr = svc["networks"]["mgncs"]["ipv4_address"]
+        assert addr in svc["environment"]["ROS_STATIC_PEERS"].split(";")
         assert svc["environment"]["ROS_DOMAIN_ID"]
     assert compose["networks"]["mgncs"]["driver"] == "bridge"
     assert (tmp_path / "run" / "run_config.json").is_file()

@@ -445,8 +445,9 @@ class GraphRun:
         partial = "" if outcome.status in ("completed", "diverged") else f" -- PARTIAL run ({outcome.status})"
         self.log(f"  verdict: {metrics['verdict']} ({d['reason']}){partial}")
         rtf = r.get("realtime_factor")
+        launcher = f", launcher {outcome.wall_s:.1f} s" if outcome.wall_s > 0 else ""
         self.log(f"  {metrics['simulated_s']:.1f} s simulated, plant {res.wall_s:.1f} s wall"
-                 f"{f' ({rtf:.1f}x real time)' if rtf else ''}, launcher {outcome.wall_s:.1f} s")
+                 f"{f' ({rtf:.1f}x real time)' if rtf else ''}{launcher}")
         tau = r.get("achieved_tau_s", {})
         if tau.get("count"):
             ex = r["excess_delay_s"]
