@@ -24,7 +24,7 @@ COPY ros_ws/src /opt/mgncs/ros_ws/src
 COPY docker/entrypoint.sh /opt/mgncs/docker/entrypoint.sh
 WORKDIR /opt/mgncs
 # The project's own set-up (venv, pinned wheels, interface build with cmake, editable packages), offline.
-RUN scripts/setup.sh && rm -rf build/setup /root/.cache
+RUN scripts/setup.sh && rm -rf build/setup ~/.cache
 
 # Nodes talk over the container network (UDP): containers do not share /dev/shm, so Fast DDS's shared
 # memory transport must not be used. Discovery: the default range (SUBNET) on the compose network.
