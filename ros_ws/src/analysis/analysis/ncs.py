@@ -303,6 +303,13 @@ class _Modal:
         """f(Λr) @ X given F = f(lam_row) (shape (..., n)) and X (n, k)."""
         return F.real[..., :, None] * X + (self.sgn * F.imag)[..., :, None] * X[self.perm, :]
 
+    def restrict(self, keep: np.ndarray) -> _Modal:
+        """The modal form of the invariant subspace spanned by the rows `keep` (pairs kept whole)."""
+        new = np.full(self.perm.size, -1)
+        new[keep] = np.arange(keep.size)
+        return _Modal(self.T[:, keep], self.Tinv[keep, :], self.lam_row[keep], self.sgn[keep],
+                      new[self.perm[keep]], self.cond)
+
     def dense(self, F: np.ndarray) -> np.ndarray:
         n = F.shape[-1]
         out = np.zeros(F.shape[:-1] + (n, n))
@@ -350,6 +357,40 @@ def _real_modal(A: np.ndarray) -> _Modal:
     if not math.isfinite(cond) or cond > 1e300:
         return _Modal(T, np.full_like(T, np.nan), lam_row, sgn, perm, math.inf)
     return _Modal(T, np.linalg.inv(T), lam_row, sgn, perm, cond)
+
+
+DECOUPLED_TOL = 1e-12  # relative row/column norm below which a mode counts as structurally decoupled
+RANK_TOL = 1e-12  # relative singular value below which a controller-output direction counts as absent
+
+
+def _decoupled_modes(modal: _Modal, Bt: np.ndarray, Ct: np.ndarray) -> np.ndarray:
+    """Mask of modal rows that are uncontrollable (zero row of T⁻¹B) or unobservable (zero column of CT).
+
+    Such a mode evolves as e^{λh} whatever the loop does: in modal coordinates the lifted matrix is
+    block triangular with it on the diagonal, so it can be removed from the eigenvalue problem and its
+    eigenvalue added back exactly. Both rows of a complex pair are tested together."""
+    b = np.linalg.norm(Bt, axis=1) if Bt.size else np.zeros(Bt.shape[0])
+    c = np.linalg.norm(Ct, axis=0) if Ct.size else np.zeros(Ct.shape[1])
+    b = np.hypot(b, b[modal.perm])
+    c = np.hypot(c, c[modal.perm])
+    def small(v):
+        return v <= DECOUPLED_TOL * max(v.max(initial=0.0), 1e-300)
+
+    return small(b) | small(c)
+
+
+def _output_factor(Kx: np.ndarray, Kxi: np.ndarray) -> np.ndarray:
+    """Orthonormal E (m × r) with [Kx Kxi] = E Eᵀ[Kx Kxi], r the numerical rank.
+
+    The loop then only ever applies u = E v: the held inputs u_{k−1}, … can be stored as v (r instead of
+    m numbers each); the dropped memory directions are nilpotent and only contribute zero eigenvalues.
+    (The MGC dispatches two PI commands and the sharing trims by rating: r = 4 for 6 inputs.)"""
+    M = np.hstack([Kx, Kxi])
+    if M.size == 0:
+        return np.zeros((M.shape[0], 0))
+    U, sv, _ = np.linalg.svd(M, full_matrices=False)
+    r = int(np.sum(sv > RANK_TOL * sv[0])) if sv.size and sv[0] > 0 else 0
+    return U[:, :r]
 
 
 class NcsEvaluator:
@@ -429,6 +470,7 @@ class NcsEvaluator:
             raise ValueError(f"method must be 'auto', 'modal' or 'expm' (got {method!r})")
 
         self._modal = None
+        self.n_decoupled = 0
         if method == "expm":
             self.method = "expm"
             self.method_reason = "expm per point requested"
@@ -438,7 +480,17 @@ class NcsEvaluator:
             self._modal = modal
             self.method = "modal"
             self.method_reason = f"real modal form of A, eigenvector condition number {modal.cond:.3g}"
-            self._Bt = modal.Tinv @ B
+            Bt = modal.Tinv @ B
+            hidden = _decoupled_modes(modal, Bt, self.C @ modal.T)
+            keep = np.flatnonzero(~hidden)
+            self._red = modal.restrict(keep)
+            self._Bt = Bt[keep]
+            self._hidden_lam = modal.lam_row[hidden] * 1.0
+            self._hidden_lam[modal.sgn[hidden] < 0] = np.conj(self._hidden_lam[modal.sgn[hidden] < 0])
+            self.n_decoupled = int(hidden.sum())
+            if self.n_decoupled:
+                self.method_reason += (f"; {self.n_decoupled} uncontrollable/unobservable modes deflated "
+                                       "(eigenvalues e^(lambda h) added back exactly)")
             return
         reason = (
             f"A is defective or its eigenvector matrix is ill conditioned (cond {modal.cond:.3g} > "
@@ -474,7 +526,10 @@ class NcsEvaluator:
                 self.q = blocks[2].shape[0]
         if modal:
             Kx, Kxi, Ac, BcC = blocks
-            blocks = (Kx @ self._modal.T, Kxi, Ac, BcC @ self._modal.T)
+            T = self._red.T
+            Kx = Kx @ T
+            E = _output_factor(Kx, Kxi)
+            blocks = (E.T @ Kx, E.T @ Kxi, Ac, BcC @ T, E)
         if len(self._ctrl_cache) > 64:
             self._ctrl_cache.clear()
         self._ctrl_cache[key] = blocks
@@ -523,20 +578,32 @@ class NcsEvaluator:
                 Phi, G0, G1 = _gammas_expm(self.A, self.B, h, float(tp))
                 mats.append(_assemble(Phi, G0, G1, *self._ctrl(h, False), d))
             return np.array(mats)
-        md = self._modal
+        md = self._red
+        Kv, Kxi, Ac, BcC, E = self._ctrl(h, True)
+        BtE = self._Bt @ E
         lam = md.lam_row[None, :]
         t0 = (h - tau_p)[:, None]
         tp = tau_p[:, None]
         Phi = md.dense(np.exp(md.lam_row * h))
-        G0 = md.apply(_int_exp(lam, t0), self._Bt)  # ∫_0^{h−τ′}
-        G1 = md.apply(np.exp(lam * t0) * _int_exp(lam, tp), self._Bt)  # e^{A(h−τ′)} ∫_0^{τ′}
-        return _assemble(Phi, G0, G1, *self._ctrl(h, True), d)
+        G0 = md.apply(_int_exp(lam, t0), BtE)  # ∫_0^{h−τ′}
+        G1 = md.apply(np.exp(lam * t0) * _int_exp(lam, tp), BtE)  # e^{A(h−τ′)} ∫_0^{τ′}
+        return _assemble(Phi, G0, G1, Kv, Kxi, Ac, BcC, d)
+
+    def _deflated_eigvals(self, h: float, d: int) -> np.ndarray:
+        """The eigenvalues the reduced modal matrix leaves out: e^{λh} of the decoupled modes and the
+        zeros of the unused input-memory directions."""
+        if self._modal is None:
+            return np.zeros(0, dtype=complex)
+        r = self._ctrl(h, True)[4].shape[1]
+        return np.concatenate([np.exp(self._hidden_lam * h), np.zeros(d * (self.m - r), dtype=complex)])
 
     def transition_matrix(self, h_s: float, tau_s: float) -> np.ndarray:
         """The lifted transition matrix at (h, τ) in the evaluator's coordinates (modal or original).
 
-        Its eigenvalues are those of `transition_matrix_static/dynamic`; the matrix itself differs by
-        the similarity transform blockdiag(T, I) on the modal path."""
+        On the expm path it is `transition_matrix_static/dynamic`. On the modal path it is the reduced
+        matrix the evaluator solves: modal coordinates, decoupled modes removed and the held inputs
+        stored in the controller's output directions; its eigenvalues together with the deflated ones
+        (`eigvals`) are the full lifted matrix's."""
         h, tau = _check_h_tau(h_s, tau_s)
         d, tp = split_delay(h, tau)
         return self._stack(h, np.array([tp]), d)[0]
@@ -565,14 +632,15 @@ class NcsEvaluator:
         for d in np.unique(ds):
             idx = np.flatnonzero(ds == d)
             S = self._stack(h, tps[idx], int(d))
+            extra = self._deflated_eigvals(h, int(d))
             self.n_eig_evals += len(idx)
             if self.threads == 1 or len(idx) < 8:
-                pending.append((idx, [np.linalg.eigvals(S)]))
+                pending.append((idx, [np.linalg.eigvals(S)], extra))
                 continue
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="ncs-eig")
             chunks = np.array_split(np.arange(len(idx)), min(self.threads, len(idx)))
-            pending.append((idx, [self._pool.submit(np.linalg.eigvals, S[c]) for c in chunks]))
+            pending.append((idx, [self._pool.submit(np.linalg.eigvals, S[c]) for c in chunks], extra))
         return pending
 
     @staticmethod
@@ -581,17 +649,20 @@ class NcsEvaluator:
 
     def _collect_rho(self, pending, size: int) -> np.ndarray:
         out = np.empty(size)
-        for idx, parts in pending:
-            out[idx] = np.max(np.abs(self._parts(parts)), axis=-1)
+        for idx, parts, extra in pending:
+            ev = self._parts(parts)
+            out[idx] = np.max(np.abs(ev), axis=-1, initial=0.0)
+            if extra.size:
+                out[idx] = np.maximum(out[idx], np.max(np.abs(extra)))
         return out
 
     def eigvals_row(self, h_s: float, tau_values) -> list[np.ndarray]:
         """All eigenvalues for one h and several absolute τ (list, one array per τ)."""
         pending = self._submit_row(h_s, tau_values)
-        out: list[np.ndarray | None] = [None] * sum(len(idx) for idx, _ in pending)
-        for idx, parts in pending:
+        out: list[np.ndarray | None] = [None] * sum(len(idx) for idx, _, _ in pending)
+        for idx, parts, extra in pending:
             for i, e in zip(idx, self._parts(parts), strict=True):
-                out[i] = e
+                out[i] = np.concatenate([e, extra])
         return out
 
     def close(self) -> None:

@@ -396,6 +396,43 @@ def test_fast_evaluator_matches_straightforward_on_a_grid():
         np.testing.assert_allclose(fast_abs, ref_abs, rtol=1e-9, atol=1e-12)
 
 
+def test_decoupled_modes_and_rank_deficient_controller_are_reduced_exactly():
+    """Uncontrollable and unobservable modes (here: a lead-lag with equal time constants and a sensor
+    state nobody reads) and a controller driving 3 inputs through 2 directions are removed from the
+    eigenvalue problem; the full spectrum (deflated eigenvalues added back) must equal the exact one."""
+    rng = np.random.default_rng(11)
+    for trial in range(8):
+        A0, B0, _ = random_system(rng, n=5, m=2, unstable=bool(trial % 2))
+        n0 = A0.shape[0]
+        # append 2 uncontrollable states (they drive the plant, nothing drives them) and 1 unobservable
+        # state (driven by u, read by nobody)
+        A = np.zeros((n0 + 3, n0 + 3))
+        A[:n0, :n0] = A0
+        A[n0:n0 + 2, n0:n0 + 2] = [[-5.0, 1.0], [-1.0, -5.0]]
+        A[:n0, n0:n0 + 2] = rng.standard_normal((n0, 2))
+        A[-1, -1] = -7.0 if trial % 3 else 0.8  # an unstable hidden mode must still be found
+        B = np.zeros((n0 + 3, 3))
+        B[:n0, :2] = B0
+        B[:n0, 2] = B0 @ [0.4, -1.1]  # third input parallel to the first two
+        B[-1] = rng.standard_normal(3)
+        C = np.zeros((4, n0 + 3))
+        C[:, : n0 + 2] = rng.standard_normal((4, n0 + 2))
+        Ac, Bc = 0.8 * np.eye(2), 0.2 * rng.standard_normal((2, 4))
+        W = rng.standard_normal((3, 2))  # 3 inputs in 2 directions
+        Cc, Dc = W @ (0.3 * rng.standard_normal((2, 2))), W @ (0.2 * rng.standard_normal((2, 4)))
+        ev = NcsEvaluator(A, B, C, controller=(Ac, Bc, Cc, Dc))
+        assert ev.method == "modal"
+        assert ev.n_decoupled == 3, ev.method_reason
+        for h, tau in [(0.1, 0.0), (0.3, 0.12), (0.25, 0.25), (0.2, 0.47)]:
+            full = np.linalg.eigvals(transition_matrix_dynamic(A, B, C, Ac, Bc, Cc, Dc, h, tau))
+            got = ev.eigvals(h, tau)
+            assert got.size == full.size
+            # zeros of nilpotent Jordan blocks come out of eigvals as ~ε^(1/3): compare the rest
+            assert matched_distance(got, full, floor=1e-4) < 1e-9
+            assert ev.rho(h, tau) == pytest.approx(np.max(np.abs(full)), rel=1e-10)
+            assert ev.transition_matrix(h, tau).shape[0] < full.size  # the problem solved is smaller
+
+
 def test_fast_evaluator_dynamic_controller_and_callable_controller():
     rng = np.random.default_rng(5)
     A, B, _ = random_system(rng, n=6, m=2)
