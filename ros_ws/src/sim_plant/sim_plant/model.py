@@ -18,6 +18,7 @@ complex step in one vectorised call (see ``jacobian.py``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,10 +30,23 @@ from .powerflow import PowerFlowResult, solve_power_flow
 
 GEN_STATES = ("delta", "omega", "eq1", "ed1", "vm", "vr", "rf", "efd", "tg1", "tg2", "tg3")
 NG_STATES = len(GEN_STATES)
+# Nonlinear terms of f, per generator: electrical torque, dq currents, terminal voltage, reactive
+# power, exciter saturation E*exp(B E) and the limited governor droop output.
+NL_TERMS = ("te", "i_d", "i_q", "vt", "qe", "sat", "p_gov")
 
 
 def _col(a: np.ndarray, ndim: int) -> np.ndarray:
     return a.reshape((-1,) + (1,) * (ndim - 1))
+
+
+def _mul(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M @ v for a real matrix M. A complex v goes as its real view: half the flops of the
+    product with M upcast to complex, and small enough that OpenBLAS does not start threads
+    (which cost far more than they save here, worst of all on a loaded machine)."""
+    if v.dtype != np.complex128:
+        return M @ v
+    w = np.ascontiguousarray(v.reshape(v.shape[0], -1))
+    return (M @ w.view(np.float64)).view(np.complex128).reshape((M.shape[0],) + v.shape[1:])
 
 
 @dataclass
@@ -79,20 +93,20 @@ class PlantModel:
         self.p_min, self.p_max = arr(v, "p_min_pu"), arr(v, "p_max_pu")
         self.fm_tf, self.fm_tw = case.freq_tf_s, case.freq_tw_s
         self.loads = LoadSet(case)
-        self.gen_inc = np.zeros((nb, ng))
-        self.gen_inc[self.gen_bus, np.arange(ng)] = 1.0
         self.theta0 = 0.0      # PCC angle at initialisation (frequency block reference)
         self.theta_ref = 0.0   # unwrapping reference for the PCC angle (frame coordinates)
         self.frame_speed = 1.0  # p.u.
         self.frame_angle = 0.0  # rad, frame angle against the nominal-frequency frame
-        self.vr_held: np.ndarray | None = None  # AVR limiter state frozen by the integrator
+        self.vr_held = None  # AVR limiter state frozen by the integrator (property)
         self._param_cache: dict = {}
         self._u_dummy = np.ones(self.nu)  # g does not depend on u
         for k, name in enumerate(GEN_STATES):
             setattr(self, f"i_{name}", self.gen_state_index(name))
             # The same entries as a strided slice: a view, much cheaper than fancy indexing.
             setattr(self, f"s_{name}", slice(k, k + NG_STATES * self.ng, NG_STATES))
-        self.gen_bus_i = self.nb + self.gen_bus
+        self.gen_v = np.concatenate([self.gen_bus, nb + self.gen_bus])  # Vr, then Vi at the machines
+        self._v_low2 = float(self.loads.v_low_pu) ** 2
+        self._build_dynamics()
         self.refresh_network()
 
     # --- naming ---------------------------------------------------------------------------------
@@ -131,6 +145,7 @@ class PlantModel:
         Y = admittance_matrix(self.case, self.topology)
         self.G, self.B = Y.real.copy(), Y.imag.copy()
         self.load_on = self.loads.on_mask(self.topology)
+        self._build_network()
 
     def apply_event(self, name: str) -> None:
         """Apply a named event of the case to the topology (the caller re-solves the network)."""
@@ -152,104 +167,181 @@ class PlantModel:
         self.refresh_network()
 
     # --- equations ------------------------------------------------------------------------------
+    # f = A x + B u + c + N n(x, y, u): the linear blocks are one matrix product and the few
+    # nonlinear terms (NL_TERMS per generator, then the PCC angle) enter through N. The network is
+    # g = W [y; generator currents; nonlinear load currents]. The cost of a call is set by the
+    # number of numpy operations on 3-element arrays, not by the arithmetic, hence the fusion.
+    def _build_dynamics(self) -> None:
+        ng, nx = self.ng, self.nx
+        A, B, c = np.zeros((nx, nx)), np.zeros((nx, self.nu)), np.zeros(nx)
+        N = np.zeros((nx, len(NL_TERMS) * ng + 1))
+        theta = N.shape[1] - 1
+
+        for k in range(ng):
+            st = {name: k * NG_STATES + j for j, name in enumerate(GEN_STATES)}
+            nl = {name: j * ng + k for j, name in enumerate(NL_TERMS)}
+
+            def eq(row, scale, states=(), inputs=(), terms=(), const=0.0):
+                """d(row)/dt = scale * (sum of coefficient * variable + const)."""
+                i = st[row]  # noqa: B023 (used at once)
+                for name, a in states:
+                    A[i, st[name]] += scale * a  # noqa: B023
+                for j, a in inputs:
+                    B[i, j] += scale * a
+                for name, a in terms:
+                    N[i, nl[name]] += scale * a  # noqa: B023
+                c[i] += scale * const
+
+            t3_tc, t4_t5, kf_tf = self.t3[k] / self.tc[k], self.t4[k] / self.t5[k], self.kf[k] / self.tf[k]
+            # Swing (the frame speed term is added per call) and two-axis flux dynamics;
+            # pm = tg3 + T4/T5 (tg2 + T3/Tc tg1) is the lead-lag output of the governor.
+            eq("delta", self.omega_b, [("omega", 1.0)])
+            eq("omega", 1.0 / (2 * self.H[k]), [("tg3", 1.0), ("tg2", t4_t5), ("tg1", t4_t5 * t3_tc),
+                                                ("omega", -self.D[k])], terms=[("te", -1.0)], const=self.D[k])
+            eq("eq1", 1.0 / self.td01[k], [("efd", 1.0), ("eq1", -1.0)], terms=[("i_d", -(self.xd[k] - self.xd1[k]))])
+            eq("ed1", 1.0 / self.tq01[k], [("ed1", -1.0)], terms=[("i_q", self.xq[k] - self.xq1[k])])
+            # AVR / exciter (DC1A type) with reactive droop compensation in the measurement.
+            eq("vm", 1.0 / self.tr[k], [("vm", -1.0)], terms=[("vt", 1.0), ("qe", self.kv[k])])
+            eq("vr", 1.0 / self.ta[k], [("vm", -self.ka[k]), ("efd", -self.ka[k] * kf_tf), ("rf", self.ka[k]),
+                                        ("vr", -1.0)], inputs=[(ng + k, self.ka[k])])
+            eq("rf", 1.0 / self.tf[k], [("efd", kf_tf), ("rf", -1.0)])
+            eq("efd", 1.0 / self.te[k], [("vr", 1.0), ("efd", -self.ke[k])], terms=[("sat", -self.ae[k])])
+            # Turbine governor (PSAT type I): limited droop output p_gov, servo, transient gain, lag.
+            eq("tg1", 1.0 / self.ts[k], [("tg1", -1.0)], terms=[("p_gov", 1.0)])
+            eq("tg2", 1.0 / self.tc[k], [("tg1", 1.0 - t3_tc), ("tg2", -1.0)])
+            eq("tg3", 1.0 / self.t5[k], [("tg1", (1.0 - t4_t5) * t3_tc), ("tg2", 1.0 - t4_t5), ("tg3", -1.0)])
+        # PCC frequency measurement: washout of the bus angle, then a lag (PSAT/ANDES BusFreq):
+        # w = (theta - theta0) / (omega_b Tf) + xf;  xf' = -w / Tf;  wf' = (1 + w - wf) / Tw.
+        xf, wf, tf, tw = self.idx_xf, self.idx_wf, self.fm_tf, self.fm_tw
+        A[xf, xf] = -1.0 / tf
+        N[xf, theta] = -1.0 / (self.omega_b * tf * tf)
+        A[wf, xf], A[wf, wf], c[wf] = 1.0 / tw, -1.0 / tw, 1.0 / tw
+        N[wf, theta] = 1.0 / (self.omega_b * tf * tw)
+        self._A, self._Bu, self._c0, self._N = A, B, c, N
+        self._frame_col = np.zeros(nx)
+        self._frame_col[self.s_delta] = -self.omega_b
+        self._c_speed = None
+
+    def _build_network(self) -> None:
+        """W of g = W [y; i_d sin + i_q cos; i_q sin - i_d cos; load currents] (system base): the
+        admittance matrix, the constant-impedance loads (linear in V at every voltage) and the
+        incidence of the generators and of the other loads."""
+        nb, ng, ld = self.nb, self.ng, self.loads
+        on = self.load_on
+        lin = ld.exponent == 2.0
+        nl = np.flatnonzero(~lin & (on > 0))
+        W = np.zeros((2 * nb, 2 * nb + 2 * ng + 2 * nl.size))
+        W[:nb, :nb], W[:nb, nb:2 * nb] = -self.G, self.B
+        W[nb:, :nb], W[nb:, nb:2 * nb] = -self.B, -self.G
+        for k in np.flatnonzero(lin & (on > 0)):  # I = conj(S0) V
+            br, bi, p, q = ld.bus[k], nb + ld.bus[k], ld.p_pu[k], ld.q_pu[k]
+            W[br, br] -= p
+            W[br, bi] -= q
+            W[bi, bi] -= p
+            W[bi, br] += q
+        W[self.gen_bus, 2 * nb + np.arange(ng)] = self.s_ratio
+        W[nb + self.gen_bus, 2 * nb + ng + np.arange(ng)] = self.s_ratio
+        j = 2 * nb + 2 * ng + np.arange(nl.size)
+        W[ld.bus[nl], j] = -1.0
+        W[nb + ld.bus[nl], j + nl.size] = -1.0
+        # Their currents: s(V)/|V|^2 times [P Vr + Q Vi; P Vi - Q Vr].
+        Ml = np.zeros((2 * nl.size, 2 * nb))
+        r, n = np.arange(nl.size), nl.size
+        Ml[r, ld.bus[nl]], Ml[r, nb + ld.bus[nl]] = ld.p_pu[nl], ld.q_pu[nl]
+        Ml[n + r, nb + ld.bus[nl]], Ml[n + r, ld.bus[nl]] = ld.p_pu[nl], -ld.q_pu[nl]
+        self._W, self._Ml, self._n_nl = W, Ml, n
+        self._load_v = np.concatenate([ld.bus[nl], nb + ld.bus[nl]])
+        self._load_e = 0.5 * ld.exponent[nl] - 1.0
+        self._load_e2 = self._load_e[:, None]
+
+    @property
+    def vr_held(self) -> np.ndarray | None:
+        """AVR limiter status frozen by the integrator over a step (None: decided from the values)."""
+        return self._vr_held
+
+    @vr_held.setter
+    def vr_held(self, held: np.ndarray | None) -> None:
+        self._vr_held = held
+        self._vr_held_any = held is not None and bool(np.any(held))
+
     def _params(self, nd: int) -> dict:
         """Per-generator parameters shaped for 1-D (n,) or batched (n, K) evaluation (cached)."""
         cache = self._param_cache.get(nd)
         if cache is None:
             c = lambda a: _col(np.asarray(a, dtype=float), nd)  # noqa: E731
+            det = self.ra**2 + self.xd1 * self.xq1
             cache = {
-                "ra": c(self.ra), "xd1": c(self.xd1), "xq1": c(self.xq1),
-                "det": c(self.ra**2 + self.xd1 * self.xq1), "s": c(self.s_ratio),
-                "two_h": c(2 * self.H), "d": c(self.D), "xd_xd1": c(self.xd - self.xd1),
-                "xq_xq1": c(self.xq - self.xq1), "td01": c(self.td01), "tq01": c(self.tq01),
-                "kv": c(self.kv), "tr": c(self.tr), "ka": c(self.ka), "ta": c(self.ta),
-                "kf_tf": c(self.kf / self.tf), "tf": c(self.tf), "ke": c(self.ke), "ae": c(self.ae),
-                "be": c(self.be), "te": c(self.te), "vr_max": c(self.vr_max), "vr_min": c(self.vr_min),
-                "inv_r": c(1.0 / self.R), "p_max": c(self.p_max), "p_min": c(self.p_min), "ts": c(self.ts),
-                "tc": c(self.tc), "t3_tc": c(self.t3 / self.tc), "t4_t5": c(self.t4 / self.t5), "t5": c(self.t5),
+                "ra": c(self.ra), "ra_det": c(self.ra / det), "xd1_det": c(self.xd1 / det),
+                "xq1_det": c(self.xq1 / det), "s": c(self.s_ratio), "be": c(self.be),
+                "vr_max": c(self.vr_max), "vr_min": c(self.vr_min), "inv_r": c(1.0 / self.R),
+                "p_max": c(self.p_max), "p_min": c(self.p_min),
             }
             self._param_cache[nd] = cache
         return cache
 
     def _machine(self, x, y, P):
-        """Stator algebra: dq voltages and currents, electrical power, on machine base."""
+        """Stator algebra: dq voltages and currents, on machine base."""
         delta, eq1, ed1 = x[self.s_delta], x[self.s_eq1], x[self.s_ed1]
-        vr, vi = y[self.gen_bus], y[self.gen_bus_i]
+        vg = y[self.gen_v]
+        vr, vi = vg[:self.ng], vg[self.ng:]
         sd, cd = np.sin(delta), np.cos(delta)
         vd = vr * sd - vi * cd
         vq = vr * cd + vi * sd
         a, b = ed1 - vd, eq1 - vq
-        i_d = (P["ra"] * a + P["xq1"] * b) / P["det"]
-        i_q = (P["ra"] * b - P["xd1"] * a) / P["det"]
+        i_d = P["ra_det"] * a + P["xq1_det"] * b
+        i_q = P["ra_det"] * b - P["xd1_det"] * a
         return sd, cd, vd, vq, i_d, i_q, vr, vi
 
     def pcc_angle(self, y):
         """PCC voltage angle in the frame (unwrapped around ``theta_ref``)."""
         vr, vi = y[self.pcc], y[self.nb + self.pcc]
-        cr, sr = np.cos(self.theta_ref), np.sin(self.theta_ref)
-        return self.theta_ref + np.arctan((-vr * sr + vi * cr) / (vr * cr + vi * sr))
+        cr, sr = math.cos(self.theta_ref), math.sin(self.theta_ref)
+        return self.theta_ref + np.arctan((vi * cr - vr * sr) / (vr * cr + vi * sr))
 
     def fg(self, x, y, u):
         """Both halves of the DAE, sharing the stator algebra: returns (f, g)."""
         nd = x.ndim
         P = self._params(nd)
         sd, cd, vd, vq, i_d, i_q, vr, vi = self._machine(x, y, P)
-        omega, eq1, ed1 = x[self.s_omega], x[self.s_eq1], x[self.s_ed1]
-        vm, vr_, rf, efd = x[self.s_vm], x[self.s_vr], x[self.s_rf], x[self.s_efd]
-        tg1, tg2, tg3 = x[self.s_tg1], x[self.s_tg2], x[self.s_tg3]
-        w_ref, v_ref = u[: self.ng], u[self.ng:]
-        if nd > 1 and w_ref.ndim == 1:
-            w_ref, v_ref = w_ref[:, None], v_ref[:, None]
-        pe = vd * i_d + vq * i_q
+        omega, efd = x[self.s_omega], x[self.s_efd]
+        w_ref = u[: self.ng]
+        if nd > 1 and u.ndim == 1:
+            w_ref = w_ref[:, None]
+        te = vd * i_d + vq * i_q + P["ra"] * (i_d * i_d + i_q * i_q)
         qe = vq * i_d - vd * i_q
-        te = pe + P["ra"] * (i_d * i_d + i_q * i_q)
-        dx = np.empty(x.shape, dtype=np.result_type(x, y, u))
-        # Swing and two-axis flux dynamics.
-        dw = omega - 1.0
-        dx[self.s_delta] = self.omega_b * (omega - self.frame_speed)
-        lead = tg2 + P["t3_tc"] * tg1
-        pm = tg3 + P["t4_t5"] * lead
-        dx[self.s_omega] = (pm - te - P["d"] * dw) / P["two_h"]
-        dx[self.s_eq1] = (efd - eq1 - P["xd_xd1"] * i_d) / P["td01"]
-        dx[self.s_ed1] = (P["xq_xq1"] * i_q - ed1) / P["tq01"]
-        # AVR / exciter (DC1A type) with reactive droop compensation in the measurement.
-        dx[self.s_vm] = (np.sqrt(vr * vr + vi * vi) + P["kv"] * qe - vm) / P["tr"]
-        fb = P["kf_tf"] * efd
-        d_vr = (P["ka"] * (v_ref - vm - (fb - rf)) - vr_) / P["ta"]
+        vt = np.sqrt(vr * vr + vi * vi)
+        sat = np.exp(P["be"] * efd) * efd
+        p_gov = np.minimum(np.maximum((w_ref - omega) * P["inv_r"], P["p_min"]), P["p_max"])
+        # The block sees the absolute angle (against the nominal frame), whatever frame we use.
+        theta = self.pcc_angle(y) + (self.frame_angle - self.theta0)
+        n = np.concatenate((te, i_d, i_q, vt, qe, sat, p_gov, theta[None]))
+        if self._c_speed != self.frame_speed:
+            self._c = self._c0 + self.frame_speed * self._frame_col
+            self._c_speed = self.frame_speed
+        bu = _mul(self._Bu, u)
+        if nd == 1:
+            bu = bu + self._c
+        else:
+            bu = (bu if bu.ndim > 1 else bu[:, None]) + self._c[:, None]
+        dx = _mul(self._A, x) + _mul(self._N, n) + bu
         # Non-windup limiter: the regulator state stops at its limits. The integrator freezes which
         # limits are active over a step (``vr_held``) so that Newton sees a smooth system.
-        if self.vr_held is None:
-            rv, rd = np.real(vr_), np.real(d_vr)
+        if self._vr_held is None:
+            rv, rd = np.real(x[self.s_vr]), np.real(dx[self.s_vr])
             held = ((rv >= P["vr_max"]) & (rd > 0)) | ((rv <= P["vr_min"]) & (rd < 0))
-        else:
-            held = self.vr_held if nd == 1 else self.vr_held[:, None]
-        dx[self.s_vr] = np.where(held, 0.0, d_vr)
-        dx[self.s_rf] = (fb - rf) / P["tf"]
-        dx[self.s_efd] = (vr_ - (P["ke"] + P["ae"] * np.exp(P["be"] * efd)) * efd) / P["te"]
-        # Turbine governor (PSAT type I): droop, output limits, servo, transient gain, lag.
-        p_in = (w_ref - omega) * P["inv_r"]
-        rp = np.real(p_in)
-        p_in = np.where(rp > P["p_max"], P["p_max"] + 0.0 * p_in,
-                        np.where(rp < P["p_min"], P["p_min"] + 0.0 * p_in, p_in))
-        dx[self.s_tg1] = (p_in - tg1) / P["ts"]
-        dx[self.s_tg2] = ((1.0 - P["t3_tc"]) * tg1 - tg2) / P["tc"]
-        dx[self.s_tg3] = ((1.0 - P["t4_t5"]) * lead - tg3) / P["t5"]
-        # PCC frequency measurement: washout of the bus angle, then a lag (PSAT/ANDES BusFreq).
-        # The block sees the absolute angle (against the nominal frame), whatever frame we use.
-        theta = self.pcc_angle(y) + self.frame_angle
-        w = (theta - self.theta0) / (self.omega_b * self.fm_tf) + x[self.idx_xf]
-        dx[self.idx_xf] = -w / self.fm_tf
-        dx[self.idx_wf] = (1.0 + w - x[self.idx_wf]) / self.fm_tw
-        # Network: current balance at every bus (generator injection - load current - Y V = 0).
-        s = P["s"]
-        ig_r = (i_d * sd + i_q * cd) * s
-        ig_i = (i_q * sd - i_d * cd) * s
-        nb = self.nb
-        vr_b, vi_b = y[:nb], y[nb:]
-        lr, li = self.loads.currents(vr_b, vi_b, self.load_on)
-        g = np.empty(y.shape, dtype=dx.dtype)
-        g[:nb] = self.gen_inc @ ig_r - self.loads.incidence @ lr - (self.G @ vr_b - self.B @ vi_b)
-        g[nb:] = self.gen_inc @ ig_i - self.loads.incidence @ li - (self.B @ vr_b + self.G @ vi_b)
+            if held.any():
+                dx[self.s_vr] = np.where(held, 0.0, dx[self.s_vr])
+        elif self._vr_held_any:
+            held = self._vr_held if nd == 1 else self._vr_held[:, None]
+            dx[self.s_vr] = np.where(held, 0.0, dx[self.s_vr])
+        # Network: current balance at every bus (generator injection - load current - Y V = 0);
+        # non-constant-impedance loads draw s(V)/|V|^2 conj(S0) V, constant impedance below v_low.
+        vl = y[self._load_v]
+        sq = vl * vl
+        k = self._n_nl
+        fac = np.maximum(sq[:k] + sq[k:], self._v_low2) ** (self._load_e if nd == 1 else self._load_e2)
+        il = _mul(self._Ml, y) * np.concatenate((fac, fac))
+        g = _mul(self._W, np.concatenate((y, i_d * sd + i_q * cd, i_q * sd - i_d * cd, il)))
         return dx, g
 
     def f(self, x, y, u):
@@ -262,11 +354,10 @@ class PlantModel:
         """Measured outputs: f_pcc, v_pcc (p.u.), then P_i and Q_i of each generator (system base)."""
         P = self._params(x.ndim)
         _, _, vd, vq, i_d, i_q, _, _ = self._machine(x, y, P)
-        pe = vd * i_d + vq * i_q
-        qe = vq * i_d - vd * i_q
         s = P["s"]
         vpcc = np.sqrt(y[self.pcc] ** 2 + y[self.nb + self.pcc] ** 2)
-        return np.concatenate([x[self.idx_wf][None], vpcc[None], pe * s, qe * s])
+        return np.concatenate((x[self.idx_wf][None], vpcc[None], (vd * i_d + vq * i_q) * s,
+                               (vq * i_d - vd * i_q) * s))
 
     def terminal_voltages(self, y) -> np.ndarray:
         return np.hypot(y[self.gen_bus], y[self.nb + self.gen_bus])

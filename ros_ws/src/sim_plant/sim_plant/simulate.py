@@ -9,6 +9,7 @@ the variable, instead of returning NaN.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -74,6 +75,7 @@ class Simulator:
         self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref, model.frame_angle,
                                 model.frame_speed)
         self.stats = SolverStats()
+        self._speed_weights = model.H * model.s_ratio / np.dot(model.H, model.s_ratio)
         self._lu: dict[float, tuple] = {}  # step size -> LU factors of the Newton matrix
         self._prev = None  # last accepted (z, step) for the predictor
         self._f0 = None    # (u, f) at the last accepted point
@@ -106,7 +108,8 @@ class Simulator:
             raise ValueError(f"t_end_s = {t_end_s} is before the current time {self.state.t_s}")
         if span <= 1e-12:
             return self.state
-        n = max(1, int(np.ceil(span / self.dt_s - 1e-9)))
+        n = max(1, math.ceil(span / self.dt_s - 1e-9))
+        u_rec = u.copy() if trace is not None else None
         for i in range(n):
             # Land exactly on t_end_s: the last step ends there by construction.
             t_next = t_end_s if i == n - 1 else self.state.t_s + span / n
@@ -115,7 +118,7 @@ class Simulator:
                 trace.t_s.append(self.state.t_s)
                 trace.outputs.append(self.model.outputs(self.state.x, self.state.y))
                 trace.states.append(self.state.x.copy())
-                trace.inputs.append(u.copy())
+                trace.inputs.append(u_rec)
             if on_step is not None:
                 on_step(self.state)
         return self.state
@@ -164,41 +167,50 @@ class Simulator:
         nx = m.nx
         m.theta_ref = s.theta_ref
         # Move the frame with the machines (inertia-weighted mean speed), held over the step.
-        speed = float(np.dot(m.H * m.s_ratio, s.x[m.i_omega]) / np.dot(m.H, m.s_ratio))
+        speed = float(self._speed_weights @ s.x[m.s_omega])
         m.frame_speed, m.frame_angle = speed, s.frame_angle
         m.vr_held = None
-        if self._f0 is not None and np.array_equal(self._f0[0], u):
+        key = u.tobytes()
+        if self._f0 is not None and self._f0[0] == key:
             f0 = self._f0[1].copy()
-            f0[m.i_delta] += m.omega_b * (self._f0[2] - speed)  # same point, new frame speed
+            f0[m.s_delta] += m.omega_b * (self._f0[2] - speed)  # same point, new frame speed
         else:
             f0 = m.f(s.x, s.y, u)
         # Limiter status at the start of the step, held over it (re-decided at the next step).
-        vr = s.x[m.i_vr]
-        m.vr_held = ((vr >= m.vr_max) & (f0[m.i_vr] >= 0)) | ((vr <= m.vr_min) & (f0[m.i_vr] <= 0))
-        f0[m.i_vr] = np.where(m.vr_held, 0.0, f0[m.i_vr])
+        vr, fvr = s.x[m.s_vr], f0[m.s_vr]
+        held = ((vr >= m.vr_max) & (fvr >= 0)) | ((vr <= m.vr_min) & (fvr <= 0))
+        m.vr_held = held
+        if held.any():
+            f0[m.s_vr] = np.where(held, 0.0, fvr)
         phi_next = s.frame_angle + m.omega_b * (speed - 1.0) * h
         m.frame_angle = phi_next
+        hh = 0.5 * h
+        base = s.x + hh * f0  # trapezoidal rule: x1 - h/2 f1 - (x0 + h/2 f0) = 0
 
         def res(z):
             f, g = m.fg(z[:nx], z[nx:], u)
-            x0, f0b = (s.x, f0) if z.ndim == 1 else (s.x[:, None], f0[:, None])
-            return np.concatenate([z[:nx] - x0 - 0.5 * h * (f + f0b), g]), f
+            return np.concatenate((z[:nx] - hh * f - (base if z.ndim == 1 else base[:, None]), g)), f
 
-        z = np.concatenate([s.x, s.y])
+        z0 = np.concatenate((s.x, s.y))
         if self._prev is not None:
             # Linear extrapolation of the last step: the bus voltages rotate with the rotor
             # angles, which a zero-order guess for y would miss.
             z_prev, h_prev = self._prev
-            z = z + (z - z_prev) * (h / h_prev)
+            z = z0 + (z0 - z_prev) * (h / h_prev)
         else:
+            z = z0.copy()
             z[:nx] += h * f0
         for attempt in range(2):
             # Factorisations are kept per step size and reused for steps within 20 % of it (a chord
             # Newton method): input changes at random instants make every short step a new size.
-            near = [k for k in self._lu if abs(k - h) <= 0.2 * h] if attempt == 0 else []
-            if near:
-                lu = self._lu[min(near, key=lambda k: abs(k - h))]
-            else:
+            lu = None
+            if attempt == 0:
+                lu = self._lu.get(h)
+                if lu is None:
+                    near = [k for k in self._lu if abs(k - h) <= 0.2 * h]
+                    if near:
+                        lu = self._lu[min(near, key=lambda k: abs(k - h))]
+            if lu is None:
                 if len(self._lu) > 16:
                     self._lu.clear()
                 lu = self._lu[h] = lu_factor(complex_step_jacobian(lambda zz: res(zz)[0], z))
@@ -206,43 +218,45 @@ class Simulator:
             zz = z.copy()
             for it in range(10):
                 r, f = res(zz)
-                if np.max(np.abs(r)) < self.tol:
+                r_max = float(np.abs(r).max())
+                if r_max < self.tol:
                     if it > 3:
                         self._lu.clear()  # slow convergence: the Jacobians are stale
-                    self._prev = (np.concatenate([s.x, s.y]), h)
-                    self._f0 = (u.copy(), f, speed)
+                    self._prev = (z0, h)
+                    self._f0 = (key, f, speed)
                     s.frame_angle, s.frame_speed = phi_next, speed
                     self._accept(zz, h)
                     return True
+                if not math.isfinite(r_max):
+                    break
                 # LAPACK directly: scipy's lu_solve wrapper costs more than the solve at this size
                 dz, _ = dgetrs(lu[0], lu[1], r)
                 zz -= dz
                 self.stats.newton_iterations += 1
-                if not np.all(np.isfinite(zz)):
-                    break
         return False
 
     def _accept(self, z: np.ndarray, h: float) -> None:
         m, s = self.model, self.state
+        nb = m.nb
         x, y = z[: m.nx], z[m.nx:]
         # A regulator that crossed its limit during the step stops at the limit.
-        vr = x[m.i_vr]
-        clipped = np.clip(vr, m.vr_min, m.vr_max)
-        if np.any((clipped >= m.vr_max) | (clipped <= m.vr_min)):
-            x[m.i_vr] = clipped
+        vr = x[m.s_vr]
+        if (vr >= m.vr_max).any() or (vr <= m.vr_min).any():
+            x[m.s_vr] = np.clip(vr, m.vr_min, m.vr_max)
             self._f0 = None  # the limiter status may change: re-evaluate f at the next step
         m.vr_held = None
         s.x, s.y = x, y
-        s.theta_ref = float(np.real(m.pcc_angle(y)))
+        s.theta_ref = float(m.pcc_angle(y))
         m.theta_ref = s.theta_ref
         self.stats.steps += 1
-        omega = x[m.i_omega]
-        bad = np.flatnonzero(np.abs(omega - 1.0) > OMEGA_DEV_MAX_PU)
-        if bad.size:
+        omega = x[m.s_omega]
+        if np.abs(omega - 1.0).max() > OMEGA_DEV_MAX_PU:
+            bad = np.flatnonzero(np.abs(omega - 1.0) > OMEGA_DEV_MAX_PU)
             self._diverged(s.t_s + h, x, np.abs(x), "left the plausible range", index=m.i_omega[bad[0]])
-        vm = np.hypot(y[: m.nb], y[m.nb:])
-        bad = np.flatnonzero(vm > V_MAX_PU)
-        if bad.size:
+        v2 = y[:nb] * y[:nb] + y[nb:] * y[nb:]
+        if v2.max() > V_MAX_PU * V_MAX_PU:
+            vm = np.sqrt(v2)
+            bad = np.flatnonzero(vm > V_MAX_PU)
             raise SimulationDiverged(s.t_s + h, f"|V_{m.case.buses[bad[0]].name}|", float(vm[bad[0]]),
                                      "left the plausible range")
 
