@@ -417,6 +417,11 @@ class NcsEvaluator:
     modal decomposition of the Van Loan generator [[A, B], [0, 0]] with its eigenvalue-0 block done
     analytically. The transition matrix is assembled in those coordinates (a similarity transform: same
     eigenvalues) and the eigenvalues of all τ of one h are computed by one batched numpy eigvals call.
+    Two exact reductions shrink that eigenvalue problem: modes that the input cannot reach or the
+    output cannot see (zero row of T⁻¹B or zero column of CT) evolve as e^{λh} whatever the loop does,
+    so they are removed and e^{λh} is added back; and when the controller drives the m inputs through
+    r < m directions (u = E v), the held inputs are stored as v, which only drops zero eigenvalues.
+    For the built-in microgrid this is 36 instead of 44 (6 neutral lag-lead governor modes, r = 4).
     When A is defective or T is ill conditioned (cond(T) > cond_limit), the evaluator falls back to
     expm per point and says so (attribute `method_reason`, and a ModalFallbackWarning).
 
