@@ -218,6 +218,7 @@ class PlantModel:
         A[wf, xf], A[wf, wf], c[wf] = 1.0 / tw, -1.0 / tw, 1.0 / tw
         N[wf, theta] = 1.0 / (self.omega_b * tf * tw)
         self._A, self._Bu, self._c0, self._N = A, B, c, N
+        self._F = np.hstack([A, N, B])  # f = F [x; n; u] + c: one product
         self._frame_col = np.zeros(nx)
         self._frame_col[self.s_delta] = -self.omega_b
         self._c_speed = None
@@ -262,7 +263,7 @@ class PlantModel:
     @vr_held.setter
     def vr_held(self, held: np.ndarray | None) -> None:
         self._vr_held = held
-        self._vr_held_any = held is not None and bool(np.any(held))
+        self._vr_held_any = held is not None and bool(held.any())
 
     def _params(self, nd: int) -> dict:
         """Per-generator parameters shaped for 1-D (n,) or batched (n, K) evaluation (cached)."""
@@ -294,9 +295,13 @@ class PlantModel:
 
     def pcc_angle(self, y):
         """PCC voltage angle in the frame (unwrapped around ``theta_ref``)."""
+        ref = self.theta_ref
+        cr, sr = math.cos(ref), math.sin(ref)
+        if y.ndim == 1 and y.dtype == np.float64:  # plain floats: numpy scalars cost more
+            vr, vi = float(y[self.pcc]), float(y[self.nb + self.pcc])
+            return ref + math.atan((vi * cr - vr * sr) / (vr * cr + vi * sr))
         vr, vi = y[self.pcc], y[self.nb + self.pcc]
-        cr, sr = math.cos(self.theta_ref), math.sin(self.theta_ref)
-        return self.theta_ref + np.arctan((vi * cr - vr * sr) / (vr * cr + vi * sr))
+        return ref + np.arctan((vi * cr - vr * sr) / (vr * cr + vi * sr))
 
     def fg(self, x, y, u):
         """Both halves of the DAE, sharing the stator algebra: returns (f, g)."""
@@ -314,16 +319,17 @@ class PlantModel:
         p_gov = np.minimum(np.maximum((w_ref - omega) * P["inv_r"], P["p_min"]), P["p_max"])
         # The block sees the absolute angle (against the nominal frame), whatever frame we use.
         theta = self.pcc_angle(y) + (self.frame_angle - self.theta0)
-        n = np.concatenate((te, i_d, i_q, vt, qe, sat, p_gov, theta[None]))
         if self._c_speed != self.frame_speed:
             self._c = self._c0 + self.frame_speed * self._frame_col
+            self._c1 = self._c[:, None]
             self._c_speed = self.frame_speed
-        bu = _mul(self._Bu, u)
         if nd == 1:
-            bu = bu + self._c
+            dx = _mul(self._F, np.concatenate((x, te, i_d, i_q, vt, qe, sat, p_gov, (theta,), u))) + self._c
         else:
-            bu = (bu if bu.ndim > 1 else bu[:, None]) + self._c[:, None]
-        dx = _mul(self._A, x) + _mul(self._N, n) + bu
+            if u.ndim == 1:
+                u = np.broadcast_to(u[:, None], (u.size, x.shape[1]))
+            theta = np.broadcast_to(theta, x.shape[1:])[None]
+            dx = _mul(self._F, np.concatenate((x, te, i_d, i_q, vt, qe, sat, p_gov, theta, u))) + self._c1
         # Non-windup limiter: the regulator state stops at its limits. The integrator freezes which
         # limits are active over a step (``vr_held``) so that Newton sees a smooth system.
         if self._vr_held is None:

@@ -14,8 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import lu_factor
-from scipy.linalg.lapack import dgetrs
+from scipy.linalg.lapack import dgetrf, dgetrs
 
 from .errors import SimulationDiverged
 from .jacobian import complex_step_jacobian
@@ -24,6 +23,9 @@ from .model import Operating, PlantModel
 # Physical plausibility bounds: beyond them the run is declared diverged.
 OMEGA_DEV_MAX_PU = 0.3
 V_MAX_PU = 3.0
+# A Newton matrix is reused for steps within this relative size of its own (the next short step
+# after an input change has a new size every time; 2 % costs fewer iterations than it saves).
+H_REUSE = 0.02
 
 
 @dataclass
@@ -76,7 +78,11 @@ class Simulator:
                                 model.frame_speed)
         self.stats = SolverStats()
         self._speed_weights = model.H * model.s_ratio / np.dot(model.H, model.s_ratio)
-        self._lu: dict[float, tuple] = {}  # step size -> LU factors of the Newton matrix
+        self._jac = None   # (d(f, g)/dz, limiter status it was taken with)
+        self._lu: dict[float, tuple] = {}  # step size -> LU factors of its Newton matrix
+        self._diag_x = (np.arange(model.nx), np.arange(model.nx))
+        self._vr_lo, self._vr_hi = float(np.max(model.vr_min)), float(np.min(model.vr_max))
+        self._no_held = np.zeros(model.ng, dtype=bool)
         self._prev = None  # last accepted (z, step) for the predictor
         self._f0 = None    # (u, f) at the last accepted point
         self.solve_network()
@@ -90,6 +96,7 @@ class Simulator:
         """Apply a named case event at the current time; states are continuous, the network jumps."""
         self.model.apply_event(name)
         self.stats.events += 1
+        self._jac = None
         self._lu.clear()
         self._prev = None
         self._f0 = None
@@ -109,18 +116,26 @@ class Simulator:
         if span <= 1e-12:
             return self.state
         n = max(1, math.ceil(span / self.dt_s - 1e-9))
-        u_rec = u.copy() if trace is not None else None
-        for i in range(n):
-            # Land exactly on t_end_s: the last step ends there by construction.
-            t_next = t_end_s if i == n - 1 else self.state.t_s + span / n
-            self._step_to(t_next, u)
-            if trace is not None:
-                trace.t_s.append(self.state.t_s)
-                trace.outputs.append(self.model.outputs(self.state.x, self.state.y))
-                trace.states.append(self.state.x.copy())
-                trace.inputs.append(u_rec)
-            if on_step is not None:
-                on_step(self.state)
+        rows: list = []
+        try:
+            for i in range(n):
+                # Land exactly on t_end_s: the last step ends there by construction.
+                t_next = t_end_s if i == n - 1 else self.state.t_s + span / n
+                self._step_to(t_next, u)
+                if trace is not None:
+                    rows.append((self.state.t_s, self.state.x.copy(), self.state.y))
+                if on_step is not None:
+                    on_step(self.state)
+        finally:
+            if rows:  # outputs of all steps in one batched call (also for a run that diverged)
+                out = self.model.outputs(np.stack([r[1] for r in rows], 1), np.stack([r[2] for r in rows], 1))
+                out = out.T.copy()
+                u_rec = u.copy()
+                for k, (t, x, _) in enumerate(rows):
+                    trace.t_s.append(t)
+                    trace.outputs.append(out[k])
+                    trace.states.append(x)
+                    trace.inputs.append(u_rec)
         return self.state
 
     def outputs(self) -> np.ndarray:
@@ -177,11 +192,16 @@ class Simulator:
         else:
             f0 = m.f(s.x, s.y, u)
         # Limiter status at the start of the step, held over it (re-decided at the next step).
-        vr, fvr = s.x[m.s_vr], f0[m.s_vr]
-        held = ((vr >= m.vr_max) & (fvr >= 0)) | ((vr <= m.vr_min) & (fvr <= 0))
+        vr = s.x[m.s_vr]
+        if self._vr_inside(vr):
+            held = self._no_held
+        else:
+            fvr = f0[m.s_vr]
+            held = ((vr >= m.vr_max) & (fvr >= 0)) | ((vr <= m.vr_min) & (fvr <= 0))
+            if held.any():
+                f0[m.s_vr] = np.where(held, 0.0, fvr)
         m.vr_held = held
-        if held.any():
-            f0[m.s_vr] = np.where(held, 0.0, fvr)
+        held_key = held.tobytes()
         phi_next = s.frame_angle + m.omega_b * (speed - 1.0) * h
         m.frame_angle = phi_next
         hh = 0.5 * h
@@ -201,27 +221,33 @@ class Simulator:
             z = z0.copy()
             z[:nx] += h * f0
         for attempt in range(2):
-            # Factorisations are kept per step size and reused for steps within 20 % of it (a chord
-            # Newton method): input changes at random instants make every short step a new size.
-            lu = None
-            if attempt == 0:
-                lu = self._lu.get(h)
-                if lu is None:
-                    near = [k for k in self._lu if abs(k - h) <= 0.2 * h]
-                    if near:
-                        lu = self._lu[min(near, key=lambda k: abs(k - h))]
+            # Chord Newton: the Jacobian of (f, g) is kept until convergence slows (or events), and
+            # the Newton matrix of a step size is built from it and factorised (cheap next to a
+            # Jacobian); input changes at random instants make every short step a new size.
+            if attempt == 1 or self._jac is None or self._jac[1] != held_key:
+                self._jac = (complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z),
+                             held_key)
+                self._lu.clear()
+                self.stats.jacobians += 1
+            lu = self._lu.get(h)
+            if lu is None:
+                near = [k for k in self._lu if abs(k - h) <= H_REUSE * h]
+                if near:
+                    lu = self._lu[min(near, key=lambda k: abs(k - h))]
             if lu is None:
                 if len(self._lu) > 16:
                     self._lu.clear()
-                lu = self._lu[h] = lu_factor(complex_step_jacobian(lambda zz: res(zz)[0], z))
-                self.stats.jacobians += 1
+                M = self._jac[0].copy()
+                M[:nx] *= -hh
+                M[self._diag_x] += 1.0
+                lu = self._lu[h] = dgetrf(M, overwrite_a=True)[:2]  # LAPACK: no wrapper overhead
             zz = z.copy()
             for it in range(10):
                 r, f = res(zz)
                 r_max = float(np.abs(r).max())
                 if r_max < self.tol:
                     if it > 3:
-                        self._lu.clear()  # slow convergence: the Jacobians are stale
+                        self._jac = None  # slow convergence: the Jacobian is stale
                     self._prev = (z0, h)
                     self._f0 = (key, f, speed)
                     s.frame_angle, s.frame_speed = phi_next, speed
@@ -241,7 +267,7 @@ class Simulator:
         x, y = z[: m.nx], z[m.nx:]
         # A regulator that crossed its limit during the step stops at the limit.
         vr = x[m.s_vr]
-        if (vr >= m.vr_max).any() or (vr <= m.vr_min).any():
+        if not self._vr_inside(vr) and ((vr >= m.vr_max).any() or (vr <= m.vr_min).any()):
             x[m.s_vr] = np.clip(vr, m.vr_min, m.vr_max)
             self._f0 = None  # the limiter status may change: re-evaluate f at the next step
         m.vr_held = None
@@ -250,15 +276,19 @@ class Simulator:
         m.theta_ref = s.theta_ref
         self.stats.steps += 1
         omega = x[m.s_omega]
-        if np.abs(omega - 1.0).max() > OMEGA_DEV_MAX_PU:
+        if omega.max() - 1.0 > OMEGA_DEV_MAX_PU or 1.0 - omega.min() > OMEGA_DEV_MAX_PU:
             bad = np.flatnonzero(np.abs(omega - 1.0) > OMEGA_DEV_MAX_PU)
             self._diverged(s.t_s + h, x, np.abs(x), "left the plausible range", index=m.i_omega[bad[0]])
-        v2 = y[:nb] * y[:nb] + y[nb:] * y[nb:]
-        if v2.max() > V_MAX_PU * V_MAX_PU:
-            vm = np.sqrt(v2)
+        if 2.0 * (y * y).max() > V_MAX_PU * V_MAX_PU:  # |V|^2 <= 2 max(Vr^2, Vi^2): exact test only then
+            vm = np.hypot(y[:nb], y[nb:])
             bad = np.flatnonzero(vm > V_MAX_PU)
-            raise SimulationDiverged(s.t_s + h, f"|V_{m.case.buses[bad[0]].name}|", float(vm[bad[0]]),
-                                     "left the plausible range")
+            if bad.size:
+                raise SimulationDiverged(s.t_s + h, f"|V_{m.case.buses[bad[0]].name}|", float(vm[bad[0]]),
+                                         "left the plausible range")
+
+    def _vr_inside(self, vr: np.ndarray) -> bool:
+        """Every AVR regulator strictly inside its limits (two reductions, not four comparisons)."""
+        return self._vr_lo < vr.min() and vr.max() < self._vr_hi
 
     def _diverged(self, t: float, values: np.ndarray, score: np.ndarray, reason: str,
                   index: int | None = None) -> None:
