@@ -1,10 +1,11 @@
 """Nonlinear time-domain simulation of the plant DAE with held inputs and discrete events.
 
 Implicit trapezoidal rule on the full DAE (as PSAT and ANDES do): A-stable, so fast exciter
-time constants do not force small steps. Newton iterations reuse an LU factorisation of the
-complex-step Jacobian and refresh it only when convergence slows or after events; a step that
-still fails is halved down to ``dt_min_s`` and then reported as divergence, naming the time and
-the variable, instead of returning NaN.
+time constants do not force small steps. Chord Newton iterations keep the complex-step Jacobian
+of (f, g) and refresh it only when convergence slows or after events; the Newton matrix of each
+step size is built from it and factorised. A step that still fails is halved down to
+``dt_min_s`` and then reported as divergence, naming the time and the variable, instead of
+returning NaN.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ V_MAX_PU = 3.0
 # A Newton matrix is reused for steps within this relative size of its own (the next short step
 # after an input change has a new size every time; 2 % costs fewer iterations than it saves).
 H_REUSE = 0.02
+# Chord Newton: a step is accepted without evaluating its last residual once the measured
+# contraction per iteration times the residual is below RATE_SAFETY * tol; the Jacobian is
+# refreshed when the contraction is worse than RATE_REFRESH (tuned on the restoration scenario).
+RATE_SAFETY = 0.5
+RATE_REFRESH = 0.02
 
 
 @dataclass
@@ -77,8 +83,9 @@ class Simulator:
         self.state = PlantState(0.0, op.x.copy(), op.y.copy(), model.theta_ref, model.frame_angle,
                                 model.frame_speed)
         self.stats = SolverStats()
-        self._speed_weights = model.H * model.s_ratio / np.dot(model.H, model.s_ratio)
+        self._speed_weights = (model.H * model.s_ratio / np.dot(model.H, model.s_ratio)).tolist()
         self._jac = None   # (d(f, g)/dz, limiter status it was taken with)
+        self._rate = None  # contraction per iteration of the chord Newton method with it
         self._lu: dict[float, tuple] = {}  # step size -> LU factors of its Newton matrix
         self._diag_x = (np.arange(model.nx), np.arange(model.nx))
         self._vr_lo, self._vr_hi = float(np.max(model.vr_min)), float(np.min(model.vr_max))
@@ -182,7 +189,7 @@ class Simulator:
         nx = m.nx
         m.theta_ref = s.theta_ref
         # Move the frame with the machines (inertia-weighted mean speed), held over the step.
-        speed = float(self._speed_weights @ s.x[m.s_omega])
+        speed = sum(w * o for w, o in zip(self._speed_weights, s.x[m.s_omega].tolist(), strict=True))
         m.frame_speed, m.frame_angle = speed, s.frame_angle
         m.vr_held = None
         key = u.tobytes()
@@ -228,6 +235,7 @@ class Simulator:
                 self._jac = (complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z),
                              held_key)
                 self._lu.clear()
+                self._rate = None
                 self.stats.jacobians += 1
             lu = self._lu.get(h)
             if lu is None:
@@ -242,24 +250,40 @@ class Simulator:
                 M[self._diag_x] += 1.0
                 lu = self._lu[h] = dgetrf(M, overwrite_a=True)[:2]  # LAPACK: no wrapper overhead
             zz = z.copy()
+            rate = self._rate if attempt == 0 else None
+            r_last = None
             for it in range(10):
                 r, f = res(zz)
                 r_max = float(np.abs(r).max())
                 if r_max < self.tol:
-                    if it > 3:
-                        self._jac = None  # slow convergence: the Jacobian is stale
-                    self._prev = (z0, h)
-                    self._f0 = (key, f, speed)
-                    s.frame_angle, s.frame_speed = phi_next, speed
-                    self._accept(zz, h)
-                    return True
+                    return self._converged(zz, f, z0, h, key, speed, phi_next, it)
                 if not math.isfinite(r_max):
                     break
+                if r_last is not None:
+                    rate = r_max / r_last if rate is None or it == 1 else max(rate, r_max / r_last)
+                    self._rate = rate
+                r_last = r_max
                 # LAPACK directly: scipy's lu_solve wrapper costs more than the solve at this size
                 dz, _ = dgetrs(lu[0], lu[1], r)
                 zz -= dz
                 self.stats.newton_iterations += 1
+                if rate is not None and rate < 0.1 and rate * r_max < RATE_SAFETY * self.tol:
+                    # The chord iteration contracts by ``rate`` per step: the residual after this
+                    # correction is below the tolerance (the rate test of DASSL-type solvers), so
+                    # accept without evaluating it, with f moved along the Jacobian.
+                    return self._converged(zz, f - self._jac[0][:nx] @ dz, z0, h, key, speed, phi_next, it)
+        self._rate = None
         return False
+
+    def _converged(self, zz, f, z0, h, key, speed, phi_next, it) -> bool:
+        s = self.state
+        if it > 3 or (self._rate is not None and self._rate > RATE_REFRESH):
+            self._jac = None  # slow convergence: the Jacobian is stale
+        self._prev = (z0, h)
+        self._f0 = (key, f, speed)
+        s.frame_angle, s.frame_speed = phi_next, speed
+        self._accept(zz, h)
+        return True
 
     def _accept(self, z: np.ndarray, h: float) -> None:
         m, s = self.model, self.state
@@ -276,7 +300,8 @@ class Simulator:
         m.theta_ref = s.theta_ref
         self.stats.steps += 1
         omega = x[m.s_omega]
-        if omega.max() - 1.0 > OMEGA_DEV_MAX_PU or 1.0 - omega.min() > OMEGA_DEV_MAX_PU:
+        w = omega.tolist()  # 3 values: Python's min/max cost less than numpy reductions
+        if max(w) - 1.0 > OMEGA_DEV_MAX_PU or 1.0 - min(w) > OMEGA_DEV_MAX_PU:
             bad = np.flatnonzero(np.abs(omega - 1.0) > OMEGA_DEV_MAX_PU)
             self._diverged(s.t_s + h, x, np.abs(x), "left the plausible range", index=m.i_omega[bad[0]])
         if 2.0 * (y * y).max() > V_MAX_PU * V_MAX_PU:  # |V|^2 <= 2 max(Vr^2, Vi^2): exact test only then
@@ -287,8 +312,9 @@ class Simulator:
                                          "left the plausible range")
 
     def _vr_inside(self, vr: np.ndarray) -> bool:
-        """Every AVR regulator strictly inside its limits (two reductions, not four comparisons)."""
-        return self._vr_lo < vr.min() and vr.max() < self._vr_hi
+        """Every AVR regulator strictly inside its limits (cheaper than the comparisons per limit)."""
+        v = vr.tolist()
+        return self._vr_lo < min(v) and max(v) < self._vr_hi
 
     def _diverged(self, t: float, values: np.ndarray, score: np.ndarray, reason: str,
                   index: int | None = None) -> None:
