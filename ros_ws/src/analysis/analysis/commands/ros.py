@@ -32,6 +32,9 @@ def register(sub) -> None:
     p.add_argument("--no-isolation", action="store_true", help="use $ROS_DOMAIN_ID (unless --domain-id) and do "
                    "not restrict discovery to localhost (e.g. to reach nodes in containers)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="realtime: SCHED_FIFO priority for the reporters, the cyber link and the MGC, if the "
+                   "system permits it (default 10; 0: normal scheduling)")
     p.add_argument("--no-plot", action="store_true")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--prepare-only", action="store_true", help="write run_config.json into --out and print the "
@@ -92,8 +95,9 @@ def cmd_run(args) -> int:
 
     sc = load_scenario(args.scenario)
     try:
+        sched = {} if args.rt_priority is None else {"rt_priority": args.rt_priority}
         run = GraphRun(sc, Path(args.out), clock=args.clock, rate=args.rate, domain_id=args.domain_id,
-                       isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot)
+                       isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot, **sched)
         if args.prepare_only:
             import shlex
 
@@ -107,7 +111,8 @@ def cmd_run(args) -> int:
             summary = run.summarise_existing()
             return 0 if summary["ros"]["status"] in ("completed", "diverged") else 1
         outcome = run_graph(sc, Path(args.out), clock=args.clock, rate=args.rate, domain_id=args.domain_id,
-                            isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot)
+                            isolation=not args.no_isolation, record=not args.no_record, plots=not args.no_plot,
+                            **sched)
     except LaunchError as exc:
         raise UserError(str(exc)) from None
     return outcome.exit_code

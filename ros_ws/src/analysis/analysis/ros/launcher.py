@@ -33,7 +33,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_plant.nodes.protocol import LINK, MGC, PCC_REPORTER, PLANT, lc_name
+from sim_plant.nodes.protocol import LINK, MGC, PCC_REPORTER, PLANT, RT_PRIORITY_ENV, lc_name
 
 from ..scenario import Scenario
 from . import domain as domains
@@ -48,6 +48,8 @@ NODE_MODULES = {
 RECORDER_MODULE = "analysis.nodes.recorder_node"
 RECORDER = "recorder"
 CLOCK_MODES = ("lockstep", "realtime")
+# Realtime: SCHED_FIFO priority asked for the reporters, the cyber link and the MGC (0: normal scheduling).
+DEFAULT_RT_PRIORITY = 10
 
 DEFAULT_TIMEOUTS = {"startup_s": 60.0, "match_s": 20.0, "round_s": 60.0, "end_ack_s": 5.0,
                     "participant_idle_s": 600.0}
@@ -150,12 +152,16 @@ class RunOutcome:
 class GraphRun:
     def __init__(self, scenario: Scenario, out_dir: Path, clock: str = "lockstep", rate: float = 1.0,
                  domain_id: int | None = None, isolation: bool = True, record: bool = True,
-                 timeouts: dict | None = None, plots: bool = True, log=print):
+                 timeouts: dict | None = None, plots: bool = True, rt_priority: int = DEFAULT_RT_PRIORITY,
+                 log=print):
         if clock not in CLOCK_MODES:
             raise LaunchError(f"--clock must be one of {', '.join(CLOCK_MODES)} (got {clock!r})")
         if not (math.isfinite(rate) and rate > 0):
             raise LaunchError(f"--rate must be a positive number (got {rate})")
+        if not 0 <= rt_priority <= 99:
+            raise LaunchError(f"--rt-priority must be in 0..99 (got {rt_priority})")
         self.sc, self.clock, self.rate = scenario, clock, rate
+        self.rt_priority = int(rt_priority)
         self.out = Path(out_dir).resolve()
         self.isolation, self.record, self.plots = isolation, record, plots
         self.log = log
@@ -193,6 +199,11 @@ class GraphRun:
         env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
         env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
         env["PYTHONUNBUFFERED"] = "1"
+        if self.clock == "realtime":
+            # No BLAS worker threads: the matrices are small, and idle OpenBLAS threads spin on the cores
+            # the graph needs to be on time (measured: the plant's CPU time 7x with them).
+            for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+                env.setdefault(var, "1")
         env.setdefault("MPLBACKEND", "Agg")
         return env
 
@@ -226,6 +237,8 @@ class GraphRun:
         np_.log_path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(np_.log_path, "wb")
         try:
+            if self.clock == "realtime" and self.rt_priority > 0 and np_.name not in (PLANT, RECORDER):
+                env = {**env, RT_PRIORITY_ENV: str(self.rt_priority)}  # the report path: see protocol
             np_.proc = subprocess.Popen(np_.argv, env=env, stdin=subprocess.DEVNULL, stdout=fh,
                                         stderr=subprocess.STDOUT, preexec_fn=_pdeathsig, cwd=str(self.out))
         finally:
@@ -454,10 +467,25 @@ class GraphRun:
             self.log(f"  achieved tau: mean {tau['mean'] * 1e3:.1f} ms, p99 {tau['p99'] * 1e3:.1f} ms over "
                      f"{tau['count']} setpoints; achieved - configured: p50 {ex['p50'] * 1e3:.3f} ms, "
                      f"p99 {ex['p99'] * 1e3:.3f} ms, max {ex['max'] * 1e3:.3f} ms")
+        if r.get("clock") == "realtime":
+            self.log(f"  scheduling: {describe_scheduling(r.get('scheduling', {}))}")
         lo = r["losses"]
         self.log(f"  losses: up {lo['up']}, down {lo['down']} {lo['by_reason']}")
         self.log(f"  wrote {self.out / 'summary.json'}" + (", run.mcap" if r["recording"] else " (no recording)"))
         return metrics
+
+
+def describe_scheduling(by_node: dict) -> str:
+    """'SCHED_FIFO 10: cyber_link, ...; SCHED_OTHER: plant, ...' (and why a node was refused)."""
+    groups: dict[str, list[str]] = {}
+    refused = []
+    for name, sch in sorted(by_node.items()):
+        pol = sch.get("policy", "?") + (f" {sch['priority']}" if "priority" in sch else "")
+        groups.setdefault(pol, []).append(name)
+        if sch.get("refused"):
+            refused.append(sch["refused"])
+    text = "; ".join(f"{pol}: {', '.join(names)}" for pol, names in groups.items()) or "unknown"
+    return text + (f" (refused: {refused[0]})" if refused else "")
 
 
 class _NodeFailed(Exception):

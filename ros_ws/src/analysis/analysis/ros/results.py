@@ -122,6 +122,10 @@ def ros_metrics(run_dir: Path) -> dict:
     out["losses"] = {"up": ls.get("up", {}).get("lost"), "down": ls.get("down", {}).get("lost"),
                      "by_reason": link.get("lost_by_reason", {})}
     out["injections"] = link.get("injections", [])
+    gens = cfg.get("generators", [])
+    names = ["plant", "mgc", "cyber_link", "pcc_reporter", *(f"lc_{g}" for g in gens)]
+    out["scheduling"] = {n: _node_json(run_dir, n).get("scheduling") for n in names
+                         if _node_json(run_dir, n).get("scheduling")}
     out["plant"] = {k: plant.get(k) for k in ("status", "simulated_s", "wall_s", "round_wait_s", "counters")}
     sim_s, wall = plant.get("simulated_s") or 0.0, plant.get("wall_s") or 0.0
     out["realtime_factor"] = sim_s / wall if wall > 0 else None

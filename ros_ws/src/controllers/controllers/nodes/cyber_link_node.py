@@ -267,6 +267,10 @@ class CyberLinkNode(Participant):
     def on_step(self, msg) -> None:
         self._send_dones()
 
+    def critical_time_s(self) -> float | None:
+        step = self.steps.get(self._done + 1)  # the sample whose reports are still to pass
+        return None if step is None else float(step.time_s)
+
     def _send_dones(self) -> None:
         """DONE for step k once every report of sample k went through the link."""
         n = len(self.sources)

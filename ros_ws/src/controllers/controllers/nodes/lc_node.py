@@ -13,7 +13,9 @@ with its reactive-sharing trim, which makes the LC stateful).
   Lockstep: a command delivered before the next sample instant is applied once the MGC's list of the
   round's commands (/mgc/round) is known and each of them arrived or was announced lost (/link/loss),
   so no later message can overtake it; the DONE answer lists the setpoints published.
-  Realtime: a command is applied when the shared clock is within ``lead_s`` of its delivery time.
+  Realtime: a command is applied when the shared clock is within ``lead_s`` of its delivery time (default:
+  the plant's lead, 2.5 integration steps, plus 0.05 s, so that the setpoint reaches the plant before the
+  plant integrates past its application time).
 * Command timeout: at every sample the LC checks ``LocalController.check_timeout`` and reports
   entering/leaving its fallback on /run/events.
 """
@@ -30,6 +32,7 @@ from sim_plant.nodes.protocol import (
     TOPIC_MGC_ROUND,
     TOPIC_SETPOINT,
     control_setup,
+    default_lc_lead_s,
     lc_name,
     main_wrapper,
     protocol_qos,
@@ -48,7 +51,7 @@ class LcNode(Reporter):
         gen = self.node.declare_parameter("generator", gen or "").value
         if gen not in self.cfg.generators:
             raise SystemExit(f"{self.name}: parameter generator must be one of {self.cfg.generators} (got {gen!r})")
-        self.lead_s = float(self.node.declare_parameter("lead_s", 0.05).value)
+        self.lead_s = float(self.node.declare_parameter("lead_s", default_lc_lead_s(self.cfg.scenario["dt_s"])).value)
         self.generator = self.source = gen
         _, _, _, params = control_setup(self.cfg)
         self.i = params.generators.index(gen)

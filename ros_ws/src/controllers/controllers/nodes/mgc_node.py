@@ -231,6 +231,10 @@ class MgcNode(Participant):
                 self.pub_round.publish(msg)
                 self._issued = []
 
+    def critical_time_s(self) -> float | None:
+        # realtime: a step stays in self.steps until every report of it has arrived (or was lost)
+        return float(self.steps[min(self.steps)].time_s) if self.steps else None
+
     def next_wakeup_s(self) -> float:
         if self.clock.mode != "realtime" or not self.core.heap:
             return 0.1

@@ -49,6 +49,10 @@ class Reporter(Participant):
             return 0.1
         return max(0.0, min(0.1, self.clock.wall_until(float(s.time_s))))
 
+    def critical_time_s(self) -> float | None:
+        s = self._samples.get(self._reported + 1)
+        return None if s is None else float(s.time_s)
+
     def poll(self) -> None:
         if self.clock.mode == "realtime":
             self._advance()

@@ -9,7 +9,7 @@ step announcement (/sync/step).
 * lockstep (default): before integrating past t_k it waits until every participant answered DONE
   for step k and every command the MGC issued in that step has an outcome (a Setpoint from the LC or
   a LossNotice from the cyber link). Deterministic; equal to the offline simulator.
-* realtime: sim time = (wall - epoch) * rate; the plant integrates at most one step ahead of that
+* realtime: sim time = (wall - epoch) * rate; the plant integrates at most 2.5 steps ahead of that
   clock and never waits for the graph. A setpoint that arrives after its stamped application time
   is applied on arrival; /plant/applied records the achieved time.
 
@@ -48,6 +48,7 @@ from .protocol import (
     main_wrapper,
     plant_setup,
     protocol_qos,
+    realtime_plant_lead_s,
     time_msg,
 )
 
@@ -187,7 +188,7 @@ class PlantNode(GraphNode):
     # --- run ----------------------------------------------------------------------------------------
     def run(self) -> int:
         self.wait_ready()
-        self.cpu_at_start = time.process_time()
+        self.mark_run_start()
         t0 = self._t_run = time.perf_counter()
         try:
             if self.mode == "lockstep":
@@ -245,7 +246,7 @@ class PlantNode(GraphNode):
         # The plant integrates up to `lead` ahead of the shared clock, so that each sample is out before
         # its instant (the reporters send it at t_k). A setpoint that arrives after its stamped time is
         # applied where the plant is, at most `lead` ahead of the clock (recorded on /plant/applied).
-        lead = 2.5 * self.dt
+        lead = realtime_plant_lead_s(self.dt)
         while heap:
             t_e, _, _, kind, _ = heap[0]
             if t_e > self.duration:

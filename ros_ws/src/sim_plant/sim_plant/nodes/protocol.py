@@ -93,6 +93,53 @@ def status_qos():
 
 NAN = math.nan
 
+# --- realtime timing -----------------------------------------------------------------------------
+# Realtime: a participant stops sleeping in the wait set HOT_GUARD_WALL_S before each sample instant it
+# must react to and polls until its work of that sample is done (at most HOT_MAX_WALL_S after the
+# instant). A process asleep when its deadline or a message comes is woken late on this VM (an idle
+# vCPU halts; 0.3-1 ms per wake, measured), and a report passes three processes (reporter, cyber link,
+# MGC) before the MGC computes; polling keeps them awake for the few milliseconds that matter.
+HOT_GUARD_WALL_S = 0.002
+HOT_MAX_WALL_S = 0.02
+# The plant integrates up to this far ahead of the shared clock, so that each sample is out before its
+# instant. A setpoint that reaches the plant after the plant has passed its application time takes
+# effect late, so the LCs hand setpoints over earlier than that, by a margin (their lead_s).
+PLANT_LEAD_STEPS = 2.5
+SETPOINT_MARGIN_S = 0.05
+
+
+def realtime_plant_lead_s(dt_s: float) -> float:
+    """Simulation seconds the realtime plant integrates ahead of the shared clock."""
+    return PLANT_LEAD_STEPS * float(dt_s)
+
+
+def default_lc_lead_s(dt_s: float) -> float:
+    """Realtime: how long before a command's delivery time the LC publishes its setpoint (simulation s):
+    the plant's lead plus a margin, so that the setpoint is there before the plant integrates past it."""
+    return realtime_plant_lead_s(dt_s) + SETPOINT_MARGIN_S
+
+
+# --- scheduling ----------------------------------------------------------------------------------
+# Realtime runs: the launcher asks the nodes on the report path (reporters, cyber link, MGC) for
+# SCHED_FIFO at this priority through the environment; it is set before rclpy starts, so that the DDS
+# threads inherit it. Other processes on the host (and the plant and the recorder) then cannot delay a
+# report by taking its core.
+RT_PRIORITY_ENV = "MGNCS_RT_PRIORITY"
+SCHEDULING: dict = {"policy": "SCHED_OTHER"}
+
+
+def apply_scheduling() -> dict:
+    """SCHED_FIFO at $MGNCS_RT_PRIORITY if set and permitted; what the process got (also when refused)."""
+    raw = os.environ.get(RT_PRIORITY_ENV, "").strip()
+    if raw and raw != "0":
+        try:
+            prio = int(raw)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            SCHEDULING.update(policy="SCHED_FIFO", priority=prio)
+        except (ValueError, OSError) as exc:
+            SCHEDULING.update(policy="SCHED_OTHER", refused=f"SCHED_FIFO {raw}: {exc}")
+    return SCHEDULING
+
 
 # --- run configuration ---------------------------------------------------------------------------
 @dataclass
@@ -260,6 +307,8 @@ class GraphNode:
         self.clock = SimClock()
         self.clock.mode = self.cfg.clock_mode
         self.cpu_at_start: float | None = None  # process CPU time when the run started (first step)
+        self._faults_at_start = 0
+        self.gc_pauses = GcPauses()
 
     def spin_once(self, timeout_s: float) -> None:
         """Wait up to timeout_s for work and do all of it (see ``lean_spin_once``)."""
@@ -279,9 +328,17 @@ class GraphNode:
         d.mkdir(parents=True, exist_ok=True)
         tmp = d / f"{self.name}.json.tmp"
         cpu = time.process_time()
-        data = {**data, "cpu_s": cpu, "cpu_run_s": cpu - self.cpu_at_start if self.cpu_at_start is not None else None}
+        data = {**data, "cpu_s": cpu, "cpu_run_s": cpu - self.cpu_at_start if self.cpu_at_start is not None else None,
+                "major_faults_run": _major_faults() - self._faults_at_start if self.cpu_at_start is not None else None,
+                "gc_run": self.gc_pauses.summary(), "scheduling": SCHEDULING}
         tmp.write_text(json.dumps(clean_json(data), indent=1))
         tmp.replace(d / f"{self.name}.json")
+
+    def mark_run_start(self) -> None:
+        """The run starts: CPU time, page faults and garbage-collector pauses are counted from here."""
+        self.cpu_at_start = time.process_time()
+        self._faults_at_start = _major_faults()
+        self.gc_pauses.start()
 
     def event(self, pub, t_s: float, kind: str, name: str, detail: str = "") -> None:
         from microgrid_interfaces.msg import RunEvent
@@ -297,6 +354,36 @@ class GraphNode:
             self.node.destroy_node()
         except Exception:  # noqa: BLE001 - best effort at exit
             pass
+
+
+def _major_faults() -> int:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_majflt
+
+
+class GcPauses:
+    """Python garbage-collector runs and their pauses (wall clock), per generation, once started."""
+
+    def __init__(self):
+        self.by_gen: dict[int, list[float]] = {}
+        self._t0 = 0.0
+
+    def start(self) -> None:
+        import gc
+
+        if self._callback not in gc.callbacks:
+            gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.by_gen.setdefault(int(info["generation"]), []).append(time.perf_counter() - self._t0)
+
+    def summary(self) -> dict:
+        return {f"gen{g}": {"count": len(v), "max_s": max(v), "total_s": sum(v)}
+                for g, v in sorted(self.by_gen.items())}
 
 
 def lean_spin_once(node, executor, timeout_s: float) -> bool:
@@ -371,6 +458,12 @@ class Participant(GraphNode):
         """Wall seconds until the node needs to run without a message (realtime timers)."""
         return 0.1
 
+    def critical_time_s(self) -> float | None:
+        """Realtime: the simulation time of the next sample this node must react to at once (its
+        report goes out, or the reports of it pass through), None if there is none pending. The run
+        loop polls from HOT_GUARD_WALL_S before it until the node's work of that sample is done."""
+        return None
+
     def on_end(self, msg) -> None:
         """The run is over: write summaries."""
 
@@ -384,7 +477,7 @@ class Participant(GraphNode):
             if msg.step_index in self.steps:
                 return
             if not self.started:
-                self.cpu_at_start = time.process_time()
+                self.mark_run_start()
             self.started = True
             self.clock.update(msg)
             self.steps[int(msg.step_index)] = msg
@@ -416,8 +509,20 @@ class Participant(GraphNode):
                 self.done_pub.publish(S(step_index=0, time_s=0.0, next_time_s=NAN, participant=self.name,
                                         done=False, kind=S.READY))
                 self._last_ready = time.monotonic()
-            self.spin_once(min(self.READY_PERIOD_S, self.next_wakeup_s()))
+            timeout = min(self.READY_PERIOD_S, self.next_wakeup_s())
+            hot = False
+            if self.clock.mode == "realtime" and self.clock.known:
+                t_crit = self.critical_time_s()
+                if t_crit is not None:
+                    until = self.clock.wall_until(t_crit)
+                    if -HOT_MAX_WALL_S < until <= HOT_GUARD_WALL_S:
+                        timeout, hot = 0.0, True
+                    elif until > HOT_GUARD_WALL_S:
+                        timeout = min(timeout, until - HOT_GUARD_WALL_S)
+            self.spin_once(timeout)
             self.poll()
+            if hot:
+                os.sched_yield()  # polling: let the other processes of the round have the core
             if time.monotonic() - self._idle_since > stall_s:
                 self.log.error(f"nothing from the plant for {stall_s:.0f} s: giving up")
                 self.exit_code = 3
@@ -468,6 +573,9 @@ def main_wrapper(factory, argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     argv = sys.argv if argv is None else argv
+    sched = apply_scheduling()
+    if "refused" in sched:
+        print(f"normal scheduling ({sched['refused']})", file=sys.stderr)
     rclpy.init(args=argv)
     obj = None
     code = 0
