@@ -44,12 +44,21 @@ def test_realtime_rate_1_delay_excess(ros_env, ros_procs, tmp_path, capsys):
     assert ex["count"] == tau["count"] > 100
     assert ex["min"] >= -1e-9, "a setpoint took effect before its emulated delay"
     late = r["late_application_s"]
+    sched = r.get("scheduling", {})
+    fifo = sorted(n for n, v in sched.items() if v.get("policy") == "SCHED_FIFO")
+    met = "met" if ex["p99"] <= 0.005 else "NOT met"
     with capsys.disabled():
         print(f"\n[realtime x1.0, 20 s] achieved - configured sample-to-application delay over {ex['count']} "
               f"setpoints: p50 {ex['p50'] * 1e3:.2f} ms, p99 {ex['p99'] * 1e3:.2f} ms, max {ex['max'] * 1e3:.2f} ms "
-              f"(target p99 <= 5 ms); achieved tau p50 {tau['p50'] * 1e3:.1f} ms; setpoints applied after their "
-              f"stamped time: p99 {late['p99'] * 1e3:.2f} ms; report send lateness p50 "
-              f"{r['send_lateness_s']['p50'] * 1e3:.2f} ms")
-    # A loose bound that catches a broken pacing or a stalled node, not the latency target (the machine
-    # is shared; see docs/ros_graph.md for measured values).
-    assert ex["p50"] < 0.05
+              f"(target p99 <= 5 ms: {met}); achieved tau p50 {tau['p50'] * 1e3:.1f} ms; setpoints applied after "
+              f"their stamped time: p99 {late['p99'] * 1e3:.2f} ms; report send lateness p50 "
+              f"{r['send_lateness_s']['p50'] * 1e3:.2f} ms; SCHED_FIFO: {', '.join(fifo) or 'none'}")
+    # The LCs hand their setpoints to the plant before the plant integrates past them: none is late
+    # unless the machine stalls for longer than the margin (0.05 s).
+    assert late["p50"] <= 1e-6, late
+    # Loose bounds that catch a broken pacing, a node asleep through its instants or a stalled node, not
+    # the 5 ms target: p99 over 47 rounds is the worst round, and on this VM a whole-VM stall of 5-70 ms
+    # (seen several times a second by a SCHED_FIFO thread that only sleeps, python bench/vm_stalls.py)
+    # lands in some round of many runs. Measured values: docs/ros_graph.md.
+    assert ex["p50"] < 0.02
+    assert ex["p99"] < 0.25
