@@ -219,6 +219,7 @@ class PlantModel:
         N[wf, theta] = 1.0 / (self.omega_b * tf * tw)
         self._A, self._Bu, self._c0, self._N = A, B, c, N
         self._F = np.hstack([A, N, B])  # f = F [x; n; u] + c: one product
+        self.df_dframe_angle = N[:, theta].copy()  # f is linear in the frame angle (the PCC block)
         self._frame_col = np.zeros(nx)
         self._frame_col[self.s_delta] = -self.omega_b
         self._c_speed = None

@@ -87,10 +87,10 @@ class Simulator:
         self._jac = None   # (d(f, g)/dz, limiter status it was taken with)
         self._rate = None  # contraction per iteration of the chord Newton method with it
         self._lu: dict[float, tuple] = {}  # step size -> LU factors of its Newton matrix
+        self._lu_last = None  # (step size, LU) used last
         self._diag_x = (np.arange(model.nx), np.arange(model.nx))
         self._vr_lo, self._vr_hi = float(np.max(model.vr_min)), float(np.min(model.vr_max))
         self._no_held = np.zeros(model.ng, dtype=bool)
-        self._prev = None  # last accepted (z, step) for the predictor
         self._f0 = None    # (u, f) at the last accepted point
         self.solve_network()
 
@@ -105,7 +105,7 @@ class Simulator:
         self.stats.events += 1
         self._jac = None
         self._lu.clear()
-        self._prev = None
+        self._lu_last = None
         self._f0 = None
         self.solve_network()
 
@@ -219,29 +219,32 @@ class Simulator:
             return np.concatenate((z[:nx] - hh * f - (base if z.ndim == 1 else base[:, None]), g)), f
 
         z0 = np.concatenate((s.x, s.y))
-        if self._prev is not None:
-            # Linear extrapolation of the last step: the bus voltages rotate with the rotor
-            # angles, which a zero-order guess for y would miss.
-            z_prev, h_prev = self._prev
-            z = z0 + (z0 - z_prev) * (h / h_prev)
-        else:
-            z = z0.copy()
-            z[:nx] += h * f0
+        # The residual at the start point is known without evaluating it: (-h f0 - h/2 df/dphi
+        # dphi, g = 0), the frame angle phi moving over the step. The chord step from there (a
+        # linearly implicit predictor) is exact for the linear blocks, input jumps included.
+        rhs = np.zeros(z0.size)
+        rhs[:nx] = h * f0 + (hh * (phi_next - s.frame_angle)) * m.df_dframe_angle
         for attempt in range(2):
             # Chord Newton: the Jacobian of (f, g) is kept until convergence slows (or events), and
             # the Newton matrix of a step size is built from it and factorised (cheap next to a
             # Jacobian); input changes at random instants make every short step a new size.
             if attempt == 1 or self._jac is None or self._jac[1] != held_key:
-                self._jac = (complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z),
+                self._jac = (complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z0),
                              held_key)
                 self._lu.clear()
+                self._lu_last = None
                 self._rate = None
                 self.stats.jacobians += 1
-            lu = self._lu.get(h)
+            # The steps of an interval differ in size only by rounding: try the last one first.
+            last = self._lu_last
+            lu = last[1] if last is not None and abs(last[0] - h) <= 1e-9 * h else None
+            if lu is None:
+                lu = self._lu.get(h)
             if lu is None:
                 near = [k for k in self._lu if abs(k - h) <= H_REUSE * h]
                 if near:
                     lu = self._lu[min(near, key=lambda k: abs(k - h))]
+                    self._lu_last = (h, lu)
             if lu is None:
                 if len(self._lu) > 16:
                     self._lu.clear()
@@ -249,14 +252,15 @@ class Simulator:
                 M[:nx] *= -hh
                 M[self._diag_x] += 1.0
                 lu = self._lu[h] = dgetrf(M, overwrite_a=True)[:2]  # LAPACK: no wrapper overhead
-            zz = z.copy()
+                self._lu_last = (h, lu)
+            zz = z0 + dgetrs(lu[0], lu[1], rhs)[0]
             rate = self._rate if attempt == 0 else None
             r_last = None
             for it in range(10):
                 r, f = res(zz)
                 r_max = float(np.abs(r).max())
                 if r_max < self.tol:
-                    return self._converged(zz, f, z0, h, key, speed, phi_next, it)
+                    return self._converged(zz, f, h, key, speed, phi_next, it)
                 if not math.isfinite(r_max):
                     break
                 if r_last is not None:
@@ -271,15 +275,14 @@ class Simulator:
                     # The chord iteration contracts by ``rate`` per step: the residual after this
                     # correction is below the tolerance (the rate test of DASSL-type solvers), so
                     # accept without evaluating it, with f moved along the Jacobian.
-                    return self._converged(zz, f - self._jac[0][:nx] @ dz, z0, h, key, speed, phi_next, it)
+                    return self._converged(zz, f - self._jac[0][:nx] @ dz, h, key, speed, phi_next, it)
         self._rate = None
         return False
 
-    def _converged(self, zz, f, z0, h, key, speed, phi_next, it) -> bool:
+    def _converged(self, zz, f, h, key, speed, phi_next, it) -> bool:
         s = self.state
         if it > 3 or (self._rate is not None and self._rate > RATE_REFRESH):
             self._jac = None  # slow convergence: the Jacobian is stale
-        self._prev = (z0, h)
         self._f0 = (key, f, speed)
         s.frame_angle, s.frame_speed = phi_next, speed
         self._accept(zz, h)
