@@ -25,13 +25,13 @@ from .model import Operating, PlantModel
 OMEGA_DEV_MAX_PU = 0.3
 V_MAX_PU = 3.0
 # A Newton matrix is reused for steps within this relative size of its own (the next short step
-# after an input change has a new size every time; 2 % costs fewer iterations than it saves).
-H_REUSE = 0.02
+# after an input change has a new size every time; 1 % costs fewer iterations than it saves).
+H_REUSE = 0.01
 # Chord Newton: a step is accepted without evaluating its last residual once the measured
 # contraction per iteration times the residual is below RATE_SAFETY * tol; the Jacobian is
 # refreshed when the contraction is worse than RATE_REFRESH (tuned on the restoration scenario).
 RATE_SAFETY = 0.5
-RATE_REFRESH = 0.02
+RATE_REFRESH = 0.01
 
 
 @dataclass
