@@ -191,12 +191,12 @@ class Simulator:
         # Move the frame with the machines (inertia-weighted mean speed), held over the step.
         speed = sum(w * o for w, o in zip(self._speed_weights, s.x[m.s_omega].tolist(), strict=True))
         m.frame_speed, m.frame_angle = speed, s.frame_angle
-        m.vr_held = None
         key = u.tobytes()
         if self._f0 is not None and self._f0[0] == key:
             f0 = self._f0[1].copy()
             f0[m.s_delta] += m.omega_b * (self._f0[2] - speed)  # same point, new frame speed
         else:
+            m.vr_held = None
             f0 = m.f(s.x, s.y, u)
         # Limiter status at the start of the step, held over it (re-decided at the next step).
         vr = s.x[m.s_vr]
