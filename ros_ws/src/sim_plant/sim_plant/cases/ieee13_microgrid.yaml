@@ -76,7 +76,7 @@ avr_defaults: &avr
   tr_s: 0.02
   ka: 50.0
   ta_s: 0.05
-  kf: 0.10             # IEEE Std 421.5 DC1A sample data
+  kf: 0.12             # IEEE Std 421.5 DC1A sample data 0.1; 0.12 keeps the voltage loop from binding under heavy load (docs/calibration.md)
   tf_s: 1.0
   ke: 1.0
   te_s: 0.4
