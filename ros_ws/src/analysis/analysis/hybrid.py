@@ -25,17 +25,9 @@ from controllers.control_law import (
 )
 from controllers.network_model import CyberLink
 from sim_plant.errors import SimulationDiverged
+from sim_plant.schedule import PLANT_TIMES, PRIORITY, SampleSchedule
 
 from .scenario import Scenario
-
-# Order of simultaneous events: plant events first, then the LC applying commands, then sampling,
-# then deliveries to the MGC (so a zero-delay loop closes within the same instant), then deadlines.
-_PRIO = {"plant_event": 0, "perturb": 1, "phase": 2, "command": 3, "sample": 4, "report": 5, "deadline": 6,
-         "end": 9}
-# Only these events touch the plant, so only their times split its integration. The ROS plant node
-# integrates over exactly the same intervals (samples, input changes, network events, the end),
-# which makes lockstep runs equal to offline runs.
-PLANT_TIMES = ("plant_event", "command", "sample", "end")
 
 
 class LinearPlant:
@@ -131,8 +123,7 @@ class HybridSimulation:
         self._pending: dict[int, dict[str, tuple]] = {}
         self._latest: dict[str, tuple[int, tuple]] = {}
         self._last_computed = -1
-        self._next_k = 0
-        self._phase_gen = 0
+        self.schedule = SampleSchedule()
         self._u = np.array([lc.references[0] for lc in self.lcs.values()] +
                            [lc.references[1] for lc in self.lcs.values()])
         self.counters = {"stale_reports": 0, "stale_commands": 0, "incomplete_samples": 0,
@@ -140,9 +131,13 @@ class HybridSimulation:
         self._fallback = {g: False for g in self.gens}
         self.plant_events: list[tuple[float, str]] = []
 
+    @property
+    def _phase_gen(self) -> int:  # the generation of the sample events still due (tests look at it)
+        return self.schedule.generation
+
     # --- event queue ------------------------------------------------------------------------------
     def _push(self, t: float, kind: str, payload=None) -> None:
-        heapq.heappush(self._heap, (t, _PRIO[kind], self._seq, kind, payload))
+        heapq.heappush(self._heap, (t, PRIORITY[kind], self._seq, kind, payload))
         self._seq += 1
 
     def run(self, trace) -> dict | None:
@@ -179,22 +174,20 @@ class HybridSimulation:
 
     def _on_phase(self, t: float, index: int) -> None:
         ph = self.sc.phases[index]
-        self._phase_gen += 1
         if index > 0:
             self.link.reconfigure("up", ph.link.up)
             self.link.reconfigure("down", ph.link.down)
         self.mgc.set_period(ph.h_s)
         for lc in self.lcs.values():
             lc.set_period(ph.h_s)
-        self._push(t, "sample", (self._phase_gen, ph.start_s, 0, ph.h_s))
+        self._push(t, "sample", self.schedule.start_phase(ph.start_s, ph.h_s))
 
     def _on_sample(self, t: float, payload) -> None:
-        gen, start, j, h = payload
-        if gen != self._phase_gen:
+        due = self.schedule.take(payload)
+        if due is None:
             return  # schedule of a phase that has ended
-        self._push(start + (j + 1) * h, "sample", (gen, start, j + 1, h))
-        k = self._next_k
-        self._next_k += 1
+        k, h = due.k, due.h_s
+        self._push(due.next_t_s, "sample", due.next_payload)
         self.counters["samples"] += 1
         y = self.plant.outputs()
         ng = len(self.gens)

@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from ..errors import SimulationDiverged
+from ..schedule import PLANT_TIMES, PRIORITY, SampleSchedule
 from ..simulate import Simulator
 from .protocol import (
     MGC,
@@ -52,10 +53,6 @@ from .protocol import (
     time_msg,
 )
 
-# The offline simulator's event priorities (analysis.hybrid._PRIO) for the events the plant sees:
-# simultaneous events run plant events first, then setpoint applications, then sampling.
-PRIO = {"plant_event": 0, "phase": 2, "command": 3, "sample": 4, "end": 9}
-PLANT_TIMES = ("plant_event", "command", "sample", "end")
 STATE_BATCH_ROWS = 50
 
 
@@ -117,8 +114,7 @@ class PlantNode(GraphNode):
         for i, ph in enumerate(self.cfg.phases):
             self._push(ph["start_s"], "phase", i)
         self._push(self.duration, "end")
-        self.phase_gen = 0
-        self.next_k = 0
+        self.schedule = SampleSchedule()
 
         self.rows = _Rows()
         self._rows_published = 0
@@ -155,7 +151,7 @@ class PlantNode(GraphNode):
         if seq is None:
             seq = (self._seq,)
             self._seq += 1
-        heapq.heappush(self.heap, (t, PRIO[kind], seq, kind, payload))
+        heapq.heappush(self.heap, (t, PRIORITY[kind], seq, kind, payload))
 
     # --- callbacks --------------------------------------------------------------------------------
     def _on_setpoint_msg(self, msg) -> None:
@@ -288,8 +284,7 @@ class PlantNode(GraphNode):
 
     def _on_phase(self, t: float, index: int) -> None:
         ph = self.cfg.phases[index]
-        self.phase_gen += 1
-        self._push(t, "sample", (self.phase_gen, ph["start_s"], 0, ph["h_s"]))
+        self._push(t, "sample", self.schedule.start_phase(ph["start_s"], ph["h_s"]))
         self.event(self.pub_events, t, "phase", f"phase {index}", f"h = {ph['h_s']} s")
 
     def _on_command(self, t: float, sp) -> None:
@@ -315,19 +310,18 @@ class PlantNode(GraphNode):
     def _next_sample(self) -> tuple[float, bool]:
         """Time of the next sample the queue will process, and whether the current one is the last."""
         cands = [e[0] for e in self.heap
-                 if (e[3] == "sample" and e[4][0] == self.phase_gen) or e[3] == "phase"]
+                 if (e[3] == "sample" and self.schedule.is_current(e[4])) or e[3] == "phase"]
         nxt = min(cands) if cands else math.inf
         if nxt > self.duration:
             return self.duration, True
         return nxt, False
 
     def _on_sample(self, t: float, payload) -> None:
-        gen, start, j, h = payload
-        if gen != self.phase_gen:
+        due = self.schedule.take(payload)
+        if due is None:
             return  # schedule of a phase that has ended
-        self._push(start + (j + 1) * h, "sample", (gen, start, j + 1, h))
-        k = self.next_k
-        self.next_k += 1
+        k, h = due.k, due.h_s
+        self._push(due.next_t_s, "sample", due.next_payload)
         self.counters["samples"] += 1
         y = self.sim.outputs()
         ng = self.ng
@@ -399,8 +393,8 @@ class PlantNode(GraphNode):
     def finish(self) -> None:
         self.publish_state()
         S = self.M["SyncStep"]
-        self.pub_step.publish(S(step_index=self.next_k, time_s=float(self.sim.t_s), next_time_s=NAN, participant=PLANT,
-                                done=False, kind=S.END, clock_mode=self.mode, rate=self.rate,
+        self.pub_step.publish(S(step_index=self.schedule.next_k, time_s=float(self.sim.t_s), next_time_s=NAN,
+                                participant=PLANT, done=False, kind=S.END, clock_mode=self.mode, rate=self.rate,
                                 wall_epoch_s=self.wall_epoch_s, status=self.status))
         self.pub_clock.publish(self.M["Clock"](clock=time_msg(self.sim.t_s)))
         self.save()
