@@ -17,13 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-from controllers.control_law import (
-    ControlParams,
-    LocalController,
-    MicrogridController,
-    control_params_from_case,
-)
+from controllers.control_law import ControlParams, LocalController, control_params_from_case
 from controllers.network_model import CyberLink
+from controllers.sample_sets import SampleSets, SetComputed
 from sim_plant.errors import SimulationDiverged
 from sim_plant.schedule import PLANT_TIMES, PRIORITY, SampleSchedule
 
@@ -114,15 +110,15 @@ class HybridSimulation:
         self.gens = list(params.generators)
         self.sources = ["PCC", *self.gens]
         self.link = CyberLink(scenario.phases[0].link, self.sources)
-        self.mgc = MicrogridController(params, scenario.phases[0].h_s)
+        # the MGC: its sample-set rules are the graph's (controllers.sample_sets)
+        self.sets = SampleSets(params, self.sources, [(ph.start_s, ph.h_s) for ph in scenario.phases],
+                               scenario.mgc_deadline_s,
+                               [(pt.at_s, pt.delta_f_pu, pt.delta_v_pu) for pt in scenario.perturbations])
         self.lcs = {g: LocalController(params, g, scenario.lc_timeout_s, scenario.phases[0].h_s)
                     for g in self.gens}
         self._heap: list = []
         self._seq = 0
         self.samples: dict[int, SampleLog] = {}
-        self._pending: dict[int, dict[str, tuple]] = {}
-        self._latest: dict[str, tuple[int, tuple]] = {}
-        self._last_computed = -1
         self.schedule = SampleSchedule()
         self._u = np.array([lc.references[0] for lc in self.lcs.values()] +
                            [lc.references[1] for lc in self.lcs.values()])
@@ -144,13 +140,16 @@ class HybridSimulation:
         sc = self.sc
         for ev in sc.events:
             self._push(ev.at_s, "plant_event", ev.event)
-        for pt in sc.perturbations:
-            self._push(pt.at_s, "perturb", pt)
         for i, ph in enumerate(sc.phases):
             self._push(ph.start_s, "phase", i)
         self._push(sc.duration_s, "end")
         try:
             while self._heap:
+                # the MGC's queue and this one have no priority in common: merged by (time, priority)
+                key = self.sets.next_key()
+                if key is not None and key < self._heap[0][:2]:
+                    self._on_set_computed(self.sets.process_next())
+                    continue
                 t, _, _, kind, payload = heapq.heappop(self._heap)
                 if t > sc.duration_s:
                     break
@@ -161,6 +160,9 @@ class HybridSimulation:
                 getattr(self, f"_on_{kind}")(t, payload)
         except SimulationDiverged as exc:
             return {"t_s": exc.t_s, "variable": exc.variable, "value": exc.value, "message": str(exc)}
+        finally:
+            for key in ("stale_reports", "incomplete_samples"):
+                self.counters[key] = self.sets.counters[key]
         return None
 
     # --- handlers ---------------------------------------------------------------------------------
@@ -168,16 +170,11 @@ class HybridSimulation:
         self.plant.apply_event(name)
         self.plant_events.append((t, name))
 
-    def _on_perturb(self, t: float, pt) -> None:
-        self.mgc.int_f += pt.delta_f_pu
-        self.mgc.int_v += pt.delta_v_pu
-
     def _on_phase(self, t: float, index: int) -> None:
         ph = self.sc.phases[index]
         if index > 0:
             self.link.reconfigure("up", ph.link.up)
             self.link.reconfigure("down", ph.link.down)
-        self.mgc.set_period(ph.h_s)
         for lc in self.lcs.values():
             lc.set_period(ph.h_s)
         self._push(t, "sample", self.schedule.start_phase(ph.start_s, ph.h_s))
@@ -200,46 +197,20 @@ class HybridSimulation:
             t_del = self.link.up[src].transit(t)
             log.reports_delivered_s[src] = t_del
             if t_del is not None:
-                self._push(t_del, "report", (k, src, values[src]))
-        deadline = self.sc.mgc_deadline_s if self.sc.mgc_deadline_s is not None else h
-        self._push(t + deadline, "deadline", k)
+                self.sets.add_report(k, src, values[src], t_del)
+        self.sets.add_sample(k, t, h)
         for g, lc in self.lcs.items():
             if lc.check_timeout(t) and not self._fallback[g]:
                 self.counters["fallback_entries"] += 1
             self._fallback[g] = lc.fallback
 
-    def _on_report(self, t: float, payload) -> None:
-        k, src, vals = payload
-        last = self._latest.get(src)
-        if last is None or k > last[0]:
-            self._latest[src] = (k, vals)
-        if k <= self._last_computed:
-            self.counters["stale_reports"] += 1
+    def _on_set_computed(self, c: SetComputed | None) -> None:
+        if c is None:
             return
-        self._pending.setdefault(k, {})[src] = vals
-        if len(self._pending[k]) == len(self.sources):
-            self._compute(t, k, complete=True)
-
-    def _on_deadline(self, t: float, k: int) -> None:
-        if k > self._last_computed and k in self._pending:
-            self.counters["incomplete_samples"] += 1
-            self._compute(t, k, complete=False)
-
-    def _compute(self, t: float, k: int, complete: bool) -> None:
-        have = self._pending.pop(k, {})
-        vals = {src: have.get(src, self._latest.get(src, (None, None))[1]) for src in self.sources}
-        if any(v is None for v in vals.values()):
-            return  # a reporter has never been heard from: nothing sensible to compute
-        for old in [j for j in self._pending if j < k]:
-            del self._pending[old]
-        self._last_computed = k
-        log = self.samples[k]
-        log.computed_s, log.complete = t, complete
-        f, v = vals["PCC"]
-        p = [vals[g][0] for g in self.gens]
-        q = [vals[g][1] for g in self.gens]
-        for cmd in self.mgc.step(k, f, v, p, q):
-            t_del = self.link.down[cmd.generator].transit(t)
+        log = self.samples[c.k]
+        log.computed_s, log.complete = c.t_s, c.complete
+        for cmd in c.commands:
+            t_del = self.link.down[cmd.generator].transit(c.t_s)
             log.commands_delivered_s[cmd.generator] = t_del
             if t_del is not None:
                 self._push(t_del, "command", cmd)

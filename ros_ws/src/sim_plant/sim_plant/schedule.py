@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 # Order of simultaneous events: plant events first, then the LC applying commands, then sampling,
 # then deliveries to the MGC (so a zero-delay loop closes within the same instant), then deadlines.
+# (controllers.sample_sets keeps the MGC's own queue: a perturbation there acts before any of its
+# events at or after its time, as its priority says.)
 PRIORITY = {"plant_event": 0, "perturb": 1, "phase": 2, "command": 3, "sample": 4, "report": 5, "deadline": 6,
             "end": 9}
 # Only these events touch the plant, so only their times split its integration: the plant node

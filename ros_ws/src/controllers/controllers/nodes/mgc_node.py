@@ -4,11 +4,9 @@
     python -m controllers.nodes.mgc_node --ros-args -p config:=RUN/run_config.json
 
 Reports arrive from the cyber link (/mgc/measurement, each stamped with its emulated delivery time) or
-are announced lost (/link/loss). The MGC takes them in simulation-time order, as the offline simulator
-does: a sample set is computed when its last report is delivered, or at the deadline (scenario
-``mgc.deadline_s``, default one period) with the last values of the missing reporters; reports of a
-sample older than the last computed one are stale. Commands go to /mgc/command with
-sent_time_s = the compute instant.
+are announced lost (/link/loss). The MGC takes them in simulation-time order with the offline
+simulator's rules (``controllers.sample_sets``: complete sets, deadlines, stale reports). Commands go
+to /mgc/command with sent_time_s = the compute instant.
 
 Lockstep: step k is handled once the plant announced it and every report of sample k has an outcome;
 then every event before the next sample's reports (or, at the last sample, up to the end of the run) is
@@ -18,8 +16,6 @@ clock reaches them; a report that arrives after its stamped delivery is used on 
 
 from __future__ import annotations
 
-import heapq
-import math
 import sys
 
 from sim_plant.nodes.protocol import (
@@ -30,121 +26,12 @@ from sim_plant.nodes.protocol import (
     TOPIC_MGC_MEASUREMENT,
     TOPIC_MGC_ROUND,
     Participant,
-    RunConfig,
     control_setup,
     main_wrapper,
     protocol_qos,
 )
 
-from ..control_law import ControlParams, MicrogridController
-
-REPORT, DEADLINE = 5, 6  # the offline simulator's priorities of these events
-
-
-class MgcCore:
-    """The MGC's handling of reports, deadlines and sample sets, without ROS.
-
-    The rules are those of the offline simulator (analysis.hybrid.HybridSimulation._on_report,
-    _on_deadline and _compute), which the dependency direction (analysis -> controllers) keeps out of
-    reach; the event keys (time, priority, sample, source) reproduce its order of simultaneous events.
-    """
-
-    def __init__(self, cfg: RunConfig, params: ControlParams):
-        sc = cfg.scenario
-        self.cfg = cfg
-        self.sources = cfg.sources
-        self.gens = list(params.generators)
-        self.mgc = MicrogridController(params, cfg.phases[0]["h_s"])
-        self.deadline_s = sc.get("mgc_deadline_s")
-        self.perturbations = [(p["at_s"], p["delta_f_pu"], p["delta_v_pu"]) for p in sc.get("perturbations", [])]
-        self.perturbations.sort(key=lambda p: p[0])  # stable: same-time perturbations keep their order
-        self._pert = 0
-        self.heap: list = []
-        self.sample_time: dict[int, float] = {}
-        self._pending: dict[int, dict[str, tuple]] = {}
-        self._sched: dict[int, float] = {}
-        self._latest: dict[str, tuple[int, tuple]] = {}
-        self._last_computed = -1
-        self.counters = {"stale_reports": 0, "incomplete_samples": 0, "computed_samples": 0, "reports": 0,
-                         "lost_reports": 0, "late_events": 0}
-        self.computed: list[tuple[int, float, bool]] = []
-
-    def add_sample(self, k: int, t_k: float, h_s: float) -> None:
-        self.sample_time[k] = t_k
-        deadline = self.deadline_s if self.deadline_s is not None else h_s
-        heapq.heappush(self.heap, (t_k + deadline, DEADLINE, k, 0, None))
-
-    def add_report(self, k: int, src: str, vals: tuple[float, float], t_delivered: float, lateness_s: float) -> None:
-        """A report of sample k delivered at t (emulated); lateness = its sent - sampled time."""
-        self.counters["reports"] += 1
-        heapq.heappush(self.heap, (t_delivered, REPORT, k, self.sources.index(src), (src, vals, lateness_s)))
-
-    def process(self, until_key: tuple | None = None, until_t: float | None = None, now: float | None = None):
-        """Handle queued events with key < until_key (lockstep) or time <= until_t (realtime, the
-        compute instant is then max(event time, now)). Returns [(t_c, scheduled, k, t_k, [Command])]."""
-        out = []
-        while self.heap:
-            e = self.heap[0]
-            if until_key is not None and e[:3] >= until_key:
-                break
-            if until_t is not None and e[0] > until_t:
-                break
-            t, prio, k, _, payload = heapq.heappop(self.heap)
-            t_c = t if now is None else max(t, now)
-            if t_c > t:
-                self.counters["late_events"] += 1
-            while self._pert < len(self.perturbations) and self.perturbations[self._pert][0] <= t:
-                _, dfp, dvp = self.perturbations[self._pert]
-                self.mgc.int_f += dfp
-                self.mgc.int_v += dvp
-                self._pert += 1
-            if prio == REPORT:
-                src, vals, lateness = payload
-                res = self._on_report(t_c, k, src, vals, t - lateness)
-            else:
-                res = self._on_deadline(t_c, k, t)
-            if res is not None:
-                out.append(res)
-        return out
-
-    def _on_report(self, t: float, k: int, src: str, vals, scheduled: float):
-        last = self._latest.get(src)
-        if last is None or k > last[0]:
-            self._latest[src] = (k, vals)
-        if k <= self._last_computed:
-            self.counters["stale_reports"] += 1
-            return None
-        self._pending.setdefault(k, {})[src] = vals
-        self._sched[k] = max(self._sched.get(k, -math.inf), scheduled)
-        if len(self._pending[k]) == len(self.sources):
-            return self._compute(t, k, True, self._sched[k])
-        return None
-
-    def _on_deadline(self, t: float, k: int, t_deadline: float):
-        if k > self._last_computed and k in self._pending:
-            self.counters["incomplete_samples"] += 1
-            return self._compute(t, k, False, t_deadline)
-        return None
-
-    def _compute(self, t: float, k: int, complete: bool, scheduled: float):
-        have = self._pending.pop(k, {})
-        self._sched.pop(k, None)
-        vals = {src: have.get(src, self._latest.get(src, (None, None))[1]) for src in self.sources}
-        if any(v is None for v in vals.values()):
-            return None  # a reporter has never been heard from: nothing sensible to compute
-        for old in [j for j in self._pending if j < k]:
-            del self._pending[old]
-            self._sched.pop(old, None)
-        self._last_computed = k
-        self.computed.append((k, t, complete))
-        self.counters["computed_samples"] += 1
-        # The reporting period in force at the compute instant (the offline simulator sets it at the
-        # start of each cyber phase, before any report of that instant).
-        self.mgc.set_period(self.cfg.phases[self.cfg.phase_index_at(t)]["h_s"])
-        f, v = vals["PCC"]
-        p = [vals[g][0] for g in self.gens]
-        q = [vals[g][1] for g in self.gens]
-        return t, scheduled, k, self.sample_time.get(k, NAN), self.mgc.step(k, f, v, p, q)
+from ..sample_sets import REPORT, SampleSets
 
 
 class MgcNode(Participant):
@@ -154,7 +41,10 @@ class MgcNode(Participant):
 
         self._Command = Command
         _, _, _, params = control_setup(self.cfg)
-        self.core = MgcCore(self.cfg, params)
+        sc = self.cfg.scenario
+        self.core = SampleSets(params, self.cfg.sources, [(ph["start_s"], ph["h_s"]) for ph in self.cfg.phases],
+                               sc.get("mgc_deadline_s"),
+                               [(p["at_s"], p["delta_f_pu"], p["delta_v_pu"]) for p in sc.get("perturbations", [])])
         self.sources = self.cfg.sources
         q = protocol_qos()
         self.pub_command = self.node.create_publisher(Command, TOPIC_MGC_COMMAND, q)
@@ -243,14 +133,14 @@ class MgcNode(Participant):
     def _publish(self, computes) -> list[tuple[int, str]]:
         issued = []
         Command = self._Command
-        for t_c, scheduled, k, t_k, cmds in computes:
-            for c in cmds:
+        for s in computes:
+            for c in s.commands:
                 self.pub_command.publish(Command(
-                    sample_index=k, target=c.generator, sampled_time_s=float(t_k), sent_time_s=float(t_c),
-                    delivered_time_s=NAN, applied_time_s=NAN, scheduled_time_s=float(scheduled),
+                    sample_index=s.k, target=c.generator, sampled_time_s=float(s.sampled_s), sent_time_s=float(s.t_s),
+                    delivered_time_s=NAN, applied_time_s=NAN, scheduled_time_s=float(s.scheduled_s),
                     p_des_pu=float(c.p_des_pu), q_des_pu=float(c.q_des_pu), delta_f_pu=float(c.delta_f_pu),
                     delta_v_pu=float(c.delta_v_pu)))
-                issued.append((k, c.generator))
+                issued.append((s.k, c.generator))
         return issued
 
     def on_end(self, msg) -> None:
