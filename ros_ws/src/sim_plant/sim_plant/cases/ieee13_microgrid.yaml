@@ -63,8 +63,8 @@ capacitors:
 # compensation: 4 states (vm, vr, rf, efd). Governor: PSAT turbine governor type I, 3 states.
 machine_defaults: &machine
   model: two_axis
-  h_s: 4.2             # inertia constant (Kundur: thermal/gas-turbine units 2.5-6 s)
-  d_pu: 2.0            # damping (pu torque / pu speed)
+  h_s: 3.8             # inertia constant (Kundur: thermal/gas-turbine units 2.5-6 s)
+  d_pu: 1.0            # damping (pu torque / pu speed)
   ra_pu: 0.005
   xd_pu: 1.8
   xq_pu: 1.7
@@ -86,10 +86,10 @@ avr_defaults: &avr
   vr_max_pu: 5.0
   kv_droop_pu: 0.05    # reactive droop K_V (paper Eq. 1): vm measures V + K_V * Q
 governor_defaults: &gov
-  r_pu: 0.05           # speed droop K_f (paper Eq. 1), pu speed per pu power
-  ts_s: 0.02           # electric fuel actuator: faster than the 0.05-0.4 s of PSAT/ANDES examples (docs/calibration.md)
-  tc_s: 0.2
-  t3_s: 0.2            # = tc: neutral transient-gain block
+  r_pu: 0.06           # speed droop K_f (paper Eq. 1), pu speed per pu power (6 %; typical 3-6 %)
+  ts_s: 0.05           # servo/actuator lag (published 0.05-0.4 s)
+  tc_s: 0.06
+  t3_s: 0.15           # > tc: transient lead of an electronic governor (docs/calibration.md)
   t4_s: 0.1            # = t5: no reheater in a gas-turbine or engine genset
   t5_s: 0.1
   p_min_pu: 0.0
@@ -99,7 +99,7 @@ generators:
   - {name: G2, label: G_b, bus: "680", s_kva: 3000, machine: *machine, avr: *avr, governor: *gov}
   - {name: G3, label: G_c, bus: "675", s_kva: 1500, machine: *machine, avr: *avr, governor: *gov}
 # PCC frequency measurement (PSAT/ANDES bus-frequency block: washout of the bus angle + lag).
-pcc_frequency: {tf_s: 0.01, tw_s: 0.02}   # about 2 cycles in all (docs/calibration.md)
+pcc_frequency: {tf_s: 0.015, tw_s: 0.02}   # washout 15 ms, lag 20 ms (ANDES BusFreq: lag 0.02 s, washout 0.1 s); docs/calibration.md
 # Low-voltage behaviour of constant-power and constant-current loads (as PSAT/ANDES do): below
 # this voltage they turn into constant impedance so that faults stay solvable.
 load_low_voltage_pu: 0.7
