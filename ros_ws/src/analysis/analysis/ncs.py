@@ -421,7 +421,7 @@ class NcsEvaluator:
     output cannot see (zero row of T⁻¹B or zero column of CT) evolve as e^{λh} whatever the loop does,
     so they are removed and e^{λh} is added back; and when the controller drives the m inputs through
     r < m directions (u = E v), the held inputs are stored as v, which only drops zero eigenvalues.
-    For the built-in microgrid this is 36 instead of 44 (6 neutral lag-lead governor modes, r = 4).
+    For the built-in microgrid this is 39 instead of 44 (3 modes of the neutral reheat block, r = 4).
     When A is defective or T is ill conditioned (cond(T) > cond_limit), the evaluator falls back to
     expm per point and says so (attribute `method_reason`, and a ModalFallbackWarning).
 
