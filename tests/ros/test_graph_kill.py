@@ -68,3 +68,40 @@ def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_pat
     # The plant saved what it had simulated when it was stopped.
     plant = json.loads((out / "nodes" / "plant.json").read_text())
     assert plant["status"] == "aborted: interrupted" and plant["simulated_s"] > 0
+
+
+def test_sigterm_to_the_launcher_stops_the_graph_cleanly(ros_env, ros_procs, tmp_path):
+    """SIGTERM (a supervisor's stop) does what Ctrl-C does: every node stopped, the summary written,
+    the recording closed and readable."""
+    out = tmp_path / "run"
+    proc = ros_procs.start("run", [ros_env.python, "-m", "analysis.cli", "run", "restoration", "--out", str(out),
+                                   "--domain-id", str(ros_env.domain_id), "--no-plot"])
+    plant_log = out / "logs" / "plant.log"
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end:
+        if plant_log.exists() and "starts" in plant_log.read_text(errors="replace"):
+            break
+        assert proc.poll() is None, ros_procs.output("run")
+        time.sleep(0.2)
+    else:
+        pytest.fail(f"the run did not start within 60 s\n{ros_procs.output('run')}")
+    time.sleep(1.0)
+    pids = {name: info["pid"] for name, info in json.loads((out / "run.json").read_text())["nodes"].items()}
+    proc.send_signal(signal.SIGTERM)
+    try:
+        rc = proc.wait(timeout=40)
+    except subprocess.TimeoutExpired:
+        rc = None
+    stdout, stderr = ros_procs.output("run")
+    log = f"{stdout}\n{stderr}"
+    assert rc == 130, f"launcher exit status {rc}\n{log}"
+    assert "interrupted; stopping every node" in stdout, log
+    for name, pid in pids.items():
+        assert f"  {name:<13} stopped" in stdout or f"  {name:<13} exited" in stdout, f"{name}\n{log}"
+        assert not _alive(pid), f"{name} (pid {pid}) is still running"
+    assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
+    from mcap.reader import make_reader
+
+    with open(out / "run.mcap", "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0

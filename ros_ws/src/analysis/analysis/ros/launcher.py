@@ -29,6 +29,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,9 @@ DEFAULT_RT_PRIORITY = 10
 DEFAULT_TIMEOUTS = {"startup_s": 60.0, "match_s": 20.0, "round_s": 60.0, "end_ack_s": 5.0,
                     "participant_idle_s": 600.0}
 
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 class LaunchError(RuntimeError):
     pass
@@ -316,9 +320,17 @@ class GraphRun:
     def run(self) -> RunOutcome:
         self.out.mkdir(parents=True, exist_ok=True)
         self.domain_id = self._pick_domain()
+        # SIGTERM (a supervisor, `kill`) stops the graph as Ctrl-C does; SIGINT is re-armed because a
+        # shell starts background jobs with it ignored.
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, _raise_interrupt)
         try:
             return self._run()
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             if self._own_lock:
                 domains.release_domain_id(self.domain_id)
 
@@ -359,7 +371,7 @@ class GraphRun:
             self.log(f"mgncs run: {message}; stopping the others")
             self._stop([x for x in self.nodes if x != n.name])
         except KeyboardInterrupt:
-            status, code, message = "interrupted", 130, "interrupted (Ctrl-C)"
+            status, code, message = "interrupted", 130, "interrupted (Ctrl-C or SIGTERM)"
             self.log("mgncs run: interrupted; stopping every node")
             self._stop(list(self.nodes))
         finally:
