@@ -26,11 +26,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_path):
-    out = tmp_path / "run"
-    # The 900 s restoration scenario in lockstep: far longer than the test waits.
+def _start_restoration(ros_env, ros_procs, out, *extra):
+    """`mgncs run restoration` (900 s lockstep: far longer than a test waits), returned once the plant
+    has started, plus 1 s so that the graph is mid-run."""
     proc = ros_procs.start("run", [ros_env.python, "-m", "analysis.cli", "run", "restoration", "--out", str(out),
-                                   "--domain-id", str(ros_env.domain_id), "--no-plot", "--no-record"])
+                                   "--domain-id", str(ros_env.domain_id), "--no-plot", *extra])
     plant_log = out / "logs" / "plant.log"
     t_end = time.monotonic() + 60
     while time.monotonic() < t_end:
@@ -40,7 +40,13 @@ def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_pat
         time.sleep(0.2)
     else:
         pytest.fail(f"the run did not start within 60 s\n{ros_procs.output('run')}")
-    time.sleep(1.0)  # mid-run
+    time.sleep(1.0)
+    return proc
+
+
+def test_killed_node_is_reported_and_the_others_stop(ros_env, ros_procs, tmp_path):
+    out = tmp_path / "run"
+    proc = _start_restoration(ros_env, ros_procs, out, "--no-record")
     nodes = json.loads((out / "run.json").read_text())["nodes"]
     pids = {name: info["pid"] for name, info in nodes.items()}
     victim = pids["mgc"]
@@ -74,18 +80,7 @@ def test_sigterm_to_the_launcher_stops_the_graph_cleanly(ros_env, ros_procs, tmp
     """SIGTERM (a supervisor's stop) does what Ctrl-C does: every node stopped, the summary written,
     the recording closed and readable."""
     out = tmp_path / "run"
-    proc = ros_procs.start("run", [ros_env.python, "-m", "analysis.cli", "run", "restoration", "--out", str(out),
-                                   "--domain-id", str(ros_env.domain_id), "--no-plot"])
-    plant_log = out / "logs" / "plant.log"
-    t_end = time.monotonic() + 60
-    while time.monotonic() < t_end:
-        if plant_log.exists() and "starts" in plant_log.read_text(errors="replace"):
-            break
-        assert proc.poll() is None, ros_procs.output("run")
-        time.sleep(0.2)
-    else:
-        pytest.fail(f"the run did not start within 60 s\n{ros_procs.output('run')}")
-    time.sleep(1.0)
+    proc = _start_restoration(ros_env, ros_procs, out)
     pids = {name: info["pid"] for name, info in json.loads((out / "run.json").read_text())["nodes"].items()}
     proc.send_signal(signal.SIGTERM)
     try:
