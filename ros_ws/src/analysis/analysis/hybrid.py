@@ -235,7 +235,7 @@ def run_scenario(scenario: Scenario, plant_kind: str = "nonlinear", progress: bo
     from controllers.closed_loop import build_closed_loop
     from sim_plant.simulate import Simulator, Trace
 
-    loop = build_closed_loop(scenario.case, scenario.loads)
+    loop = build_closed_loop(scenario.case, scenario.loads, plant_model=scenario.plant_model)
     case, model, op, params = loop.case, loop.model, loop.op, loop.params
     for i, ev in enumerate(scenario.events):
         if ev.event not in case.events:

@@ -65,6 +65,7 @@ class Scenario:
     mgc_deadline_s: float | None = None     # compute an incomplete sample set this long after t_k
     lc_timeout_s: float = math.inf          # LC fallback when commands stop for this long
     envelope: Envelope = Envelope()         # the LCs' physical limits (clamps)
+    plant_model: str = "balanced"           # "balanced" or "three_phase" (controllers.closed_loop.PLANT_MODELS)
     source: str = ""
     raw: dict = field(default_factory=dict, compare=False)
 
@@ -158,7 +159,7 @@ def parse_leg(path: str, data: Any, duration_s: float | None = None) -> LegConfi
 def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
     top = _mapping("scenario", data, {"name", "description", "case", "loads", "duration_s", "dt_s",
                                       "record_interval_s", "seed", "cyber", "events", "perturbations", "mgc",
-                                      "lc"})
+                                      "lc", "plant_model"})
     for key in ("name", "duration_s", "cyber"):
         if key not in top:
             raise ScenarioError(key, "missing required field")
@@ -218,6 +219,11 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
     mgc = _mapping("mgc", top.get("mgc", {}) or {}, {"deadline_s"})
     lc = _mapping("lc", top.get("lc", {}) or {}, {"command_timeout_s", "envelope"})
     envelope = parse_envelope("lc.envelope", lc.get("envelope"))
+    from controllers.closed_loop import PLANT_MODELS
+
+    plant_model = top.get("plant_model", "balanced")
+    if plant_model not in PLANT_MODELS:
+        raise ScenarioError("plant_model", f"unknown plant model {plant_model!r} (known: {', '.join(PLANT_MODELS)})")
     loads = top.get("loads")
     if loads is not None and (not isinstance(loads, list) or not all(isinstance(x, str | int) for x in loads)):
         raise ScenarioError("loads", f"expected a list of switchable load names, got {loads!r}")
@@ -231,7 +237,7 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
                         else _num("mgc.deadline_s", mgc["deadline_s"], positive=True)),
         lc_timeout_s=_num("lc.command_timeout_s", lc.get("command_timeout_s", math.inf), positive=True)
         if "command_timeout_s" in lc else math.inf,
-        envelope=envelope,
+        envelope=envelope, plant_model=plant_model,
         source=source, raw=data,
     )
 

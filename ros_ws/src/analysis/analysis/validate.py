@@ -36,6 +36,7 @@ class ValidationSettings:
     tol_s: float = 1e-3
     scan_step_s: float = 0.05  # coarse scan of τ before the bisections (the analytic model may halve it)
     dt_s: float = 0.02
+    plant_model: str = "balanced"  # the nonlinear plant simulated; the analytic model is always the balanced one
 
 
 NOISE_FLOOR_PU = 1e-8
@@ -52,7 +53,8 @@ def growth_rate(h_s: float, tau_s: float, st: ValidationSettings) -> float:
     sc = Scenario(name=f"validate h={h_s:.4f} tau={tau_s:.4f}", description="", case=st.case,
                   duration_s=duration, dt_s=st.dt_s, record_interval_s=st.dt_s, seed=0,
                   phases=(CyberPhase(0.0, h_s, link),), events=(),
-                  perturbations=(Perturbation(0.0, "integrator_kick", st.kick_pu, st.kick_pu),))
+                  perturbations=(Perturbation(0.0, "integrator_kick", st.kick_pu, st.kick_pu),),
+                  plant_model=st.plant_model)
     r = run_scenario(sc)
     if r.diverged:
         return float("inf")
@@ -239,7 +241,64 @@ def validate_boundary(h_values, settings: ValidationSettings = ValidationSetting
             "settings": settings.__dict__, "tau_max_s": tau_max_s, "model": model, "simulations": n_runs}
 
 
-def write_validation_outputs(res: dict, out_dir, h_grid=None, tau_grid=None, plot: bool = True) -> dict:
+# The paper's reported gap between its time-domain (unbalanced, nonlinear) boundary and its analytic
+# (balanced, linear) one: under 10 ms on the lower boundary, under 35 ms on the upper.
+PAPER_MAX_DIFFERENCE_MS = {"lower": 10.0, "upper": 35.0}
+
+
+def validation_report_md(res: dict, compare: dict | None = None) -> str:
+    """Markdown: the differences (simulated - analytic) per h and boundary, beside ``compare``'s (another plant's
+    run) and the paper's bounds."""
+    plant = res.get("settings", {}).get("plant_model", "balanced")
+    other = None if compare is None else compare.get("settings", {}).get("plant_model", "balanced")
+
+    def table(r):
+        return {(round(b["h_s"], 6), b["kind"], i): b for i, b in enumerate(sorted(
+            r["boundaries"], key=lambda b: (b["h_s"], b["kind"], b["tau_analytic_s"] or b["tau_sim_s"])))}
+
+    def fmt(v, f):
+        return "-" if v is None else format(v, f)
+
+    lines = [f"# Boundary validation: {plant} nonlinear plant against the balanced linear model's region", "",
+             f"Analytic model: {res.get('model', '')}. {res.get('simulations', '?')} simulations"
+             + (f" in {res['wall_s']:.0f} s" if "wall_s" in res else "") + ".", ""]
+    head = f"| h (s) | boundary | tau analytic (s) | tau simulated, {plant} (s) | difference {plant} (ms) |"
+    sep = "|---|---|---|---|---|"
+    cmp_rows: dict = {}
+    if compare is not None:
+        head += f" tau simulated, {other} (s) | difference {other} (ms) |"
+        sep += "---|---|"
+        for b in compare["boundaries"]:
+            cmp_rows.setdefault((round(b["h_s"], 6), b["kind"]), []).append(b)
+    head += " paper's bound (ms) |"
+    sep += "---|"
+    lines += [head, sep]
+    for (h, kind, _), b in table(res).items():
+        row = (f"| {h:.3f} | {kind} | {fmt(b['tau_analytic_s'], '.4f')} | {fmt(b['tau_sim_s'], '.4f')} | "
+               f"{fmt(b.get('difference_ms'), '+.2f')} |")
+        if compare is not None:
+            cands = cmp_rows.get((h, kind), [])
+            ta = b["tau_analytic_s"]
+            c = min(cands, key=lambda x: abs((x["tau_analytic_s"] or x["tau_sim_s"] or 0) - (ta or b["tau_sim_s"])),
+                    default=None)
+            row += f" {fmt(c and c['tau_sim_s'], '.4f')} | {fmt(c and c.get('difference_ms'), '+.2f')} |"
+        row += f" < {PAPER_MAX_DIFFERENCE_MS[kind]:g} |"
+        lines.append(row)
+    lines.append("")
+    for kind in ("lower", "upper"):
+        d = [abs(b["difference_ms"]) for b in res["boundaries"] if b["kind"] == kind and b.get("difference_ms")
+             is not None]
+        s = f"- {kind}: max |difference| {plant} {fmt(max(d) if d else None, '.2f')} ms over {len(d)} values of h"
+        if compare is not None:
+            dc = [abs(b["difference_ms"]) for b in compare["boundaries"] if b["kind"] == kind
+                  and b.get("difference_ms") is not None]
+            s += f"; {other} {fmt(max(dc) if dc else None, '.2f')} ms over {len(dc)}"
+        lines.append(s + f"; the paper: under {PAPER_MAX_DIFFERENCE_MS[kind]:g} ms.")
+    return "\n".join(lines) + "\n"
+
+
+def write_validation_outputs(res: dict, out_dir, h_grid=None, tau_grid=None, plot: bool = True,
+                             compare: dict | None = None) -> dict:
     import csv
     from pathlib import Path
 
@@ -266,6 +325,8 @@ def write_validation_outputs(res: dict, out_dir, h_grid=None, tau_grid=None, plo
                n_unpaired={"simulated": sum(r["tau_analytic_s"] is None for r in rows),
                            "analytic": sum(r["tau_sim_s"] is None for r in rows)})
     write_json(paths["summary"], res)
+    paths["report"] = out / "report.md"
+    paths["report"].write_text(validation_report_md(res, compare))
     if plot:
         import matplotlib
 

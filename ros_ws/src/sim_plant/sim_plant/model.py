@@ -284,7 +284,7 @@ class PlantModel:
     def _machine(self, x, y, P):
         """Stator algebra: dq voltages and currents, on machine base."""
         delta, eq1, ed1 = x[self.s_delta], x[self.s_eq1], x[self.s_ed1]
-        vg = y[self.gen_v]
+        vg = self._terminal_v(y)
         vr, vi = vg[:self.ng], vg[self.ng:]
         sd, cd = np.sin(delta), np.cos(delta)
         vd = vr * sd - vi * cd
@@ -293,6 +293,31 @@ class PlantModel:
         i_d = P["ra_det"] * a + P["xq1_det"] * b
         i_q = P["ra_det"] * b - P["xd1_det"] * a
         return sd, cd, vd, vq, i_d, i_q, vr, vi
+
+    def _terminal_v(self, y):
+        """Vr, then Vi of the voltage each machine's stator algebra sees."""
+        return y[self.gen_v]
+
+    @property
+    def node_names(self) -> list[str]:
+        """One name per voltage node (the order of Vr in y, and of Vi after it)."""
+        return [b.name for b in self.case.buses]
+
+    def generator_nodes(self) -> np.ndarray:
+        """The voltage nodes the machines inject into."""
+        return self.gen_bus
+
+    def deenergised_nodes(self) -> np.ndarray:
+        """Voltage nodes with no path through the network to a machine (an island that a line opening left
+        without a source): their solution is V = 0, which Newton from the pre-event voltages may miss (an
+        island of constant-power loads has a spurious root at |V| -> infinity, where their current vanishes)."""
+        from scipy.sparse.csgraph import connected_components
+
+        nb = self.nb
+        adj = (np.abs(self._W[:nb, :nb]) + np.abs(self._W[:nb, nb:2 * nb])) > 0
+        _, label = connected_components(adj, directed=False)
+        live = np.isin(label, label[self.generator_nodes()])
+        return np.flatnonzero(~live)
 
     def pcc_angle(self, y):
         """PCC voltage angle in the frame (unwrapped around ``theta_ref``)."""
@@ -341,15 +366,18 @@ class PlantModel:
         elif self._vr_held_any:
             held = self._vr_held if nd == 1 else self._vr_held[:, None]
             dx[self.s_vr] = np.where(held, 0.0, dx[self.s_vr])
-        # Network: current balance at every bus (generator injection - load current - Y V = 0);
-        # non-constant-impedance loads draw s(V)/|V|^2 conj(S0) V, constant impedance below v_low.
+        return dx, self._network(y, i_d * sd + i_q * cd, i_q * sd - i_d * cd, nd)
+
+    def _network(self, y, i_re, i_im, nd):
+        """g: current balance at every bus (generator injection - load current - Y V = 0) for the machine
+        currents (i_re, i_im, machine base, frame coordinates); non-constant-impedance loads draw
+        s(V)/|V|^2 conj(S0) V, constant impedance below v_low."""
         vl = y[self._load_v]
         sq = vl * vl
         k = self._n_nl
         fac = np.maximum(sq[:k] + sq[k:], self._v_low2) ** (self._load_e if nd == 1 else self._load_e2)
         il = _mul(self._Ml, y) * np.concatenate((fac, fac))
-        g = _mul(self._W, np.concatenate((y, i_d * sd + i_q * cd, i_q * sd - i_d * cd, il)))
-        return dx, g
+        return _mul(self._W, np.concatenate((y, i_re, i_im, il)))
 
     def f(self, x, y, u):
         return self.fg(x, y, u)[0]
@@ -374,11 +402,15 @@ class PlantModel:
         """States, algebraic variables and inputs with all derivatives zero at the power-flow point."""
         if pf is None:
             pf = solve_power_flow(self.case, self.topology)
-        x = np.zeros(self.nx)
         y = np.concatenate([pf.v.real, pf.v.imag])
-        k = self.gen_state_index
-        v_t = pf.v[self.gen_bus]
         s_m = (pf.p_gen_pu + 1j * pf.q_gen_pu) / self.s_ratio   # machine base
+        return self._initialise_machines(y, pf.v[self.gen_bus], s_m, float(np.angle(pf.v[self.pcc])))
+
+    def _initialise_machines(self, y: np.ndarray, v_t: np.ndarray, s_m: np.ndarray, theta_pcc: float) -> Operating:
+        """Machine, AVR, governor and PCC-block states in equilibrium with terminal voltages ``v_t`` (complex,
+        frame coordinates) and terminal powers ``s_m`` (machine base) of the machines' stator algebra."""
+        x = np.zeros(self.nx)
+        k = self.gen_state_index
         i_t = np.conj(s_m / v_t)
         e_q = v_t + (self.ra + 1j * self.xq) * i_t
         delta = np.angle(e_q)
@@ -408,7 +440,7 @@ class PlantModel:
                 g = self.case.generators[bad[0]]
                 raise CaseError(f"generators[{bad[0]}]", f"{g.name}: initial {name} {val[bad[0]]:.4f} p.u. is "
                                 f"outside its limits [{lo[bad[0]]}, {hi[bad[0]]}]")
-        self.theta0 = self.theta_ref = float(np.angle(pf.v[self.pcc]))
+        self.theta0 = self.theta_ref = theta_pcc
         self.frame_speed, self.frame_angle = 1.0, 0.0
         x[self.idx_xf], x[self.idx_wf] = 0.0, 1.0
         return Operating(x, y, np.concatenate([w_ref, v_ref]))

@@ -102,6 +102,10 @@ class Simulator:
     def apply_event(self, name: str) -> None:
         """Apply a named case event at the current time; states are continuous, the network jumps."""
         self.model.apply_event(name)
+        dead = self.model.deenergised_nodes()
+        if dead.size:
+            self.state.y[dead] = 0.0
+            self.state.y[self.model.nb + dead] = 0.0
         self.stats.events += 1
         self._jac = None
         self._lu.clear()
@@ -311,7 +315,7 @@ class Simulator:
             vm = np.hypot(y[:nb], y[nb:])
             bad = np.flatnonzero(vm > V_MAX_PU)
             if bad.size:
-                raise SimulationDiverged(s.t_s + h, f"|V_{m.case.buses[bad[0]].name}|", float(vm[bad[0]]),
+                raise SimulationDiverged(s.t_s + h, f"|V_{m.node_names[bad[0]]}|", float(vm[bad[0]]),
                                          "left the plausible range")
 
     def _vr_inside(self, vr: np.ndarray) -> bool:

@@ -211,11 +211,21 @@ class Load:
             return [(self.nodes[0], self.nodes[1])]
         return [(self.nodes[k], self.nodes[(k + 1) % n]) for k in range(n)]
 
-    def phase_current_a(self, v_v: complex) -> complex:
-        """Current drawn through one phase at voltage ``v_v`` across it (Load.pas DoConstant*Load)."""
+    def phase_current_a(self, v_v: complex, v_low_pu: float | None = None) -> complex:
+        """Current drawn through one phase at voltage ``v_v`` across it (Load.pas DoConstant*Load).
+
+        With ``v_low_pu``: the balanced case's load characteristic instead (the one the dynamic models use):
+        constant PQ, I or Z at every voltage above ``v_low_pu``, constant impedance below it.
+        """
         y_eq = np.conj(self.s_va_phase) / self.v_base_v**2
         if self.model == 2:
             return y_eq * v_v
+        if v_low_pu is not None:
+            e = {1: 0.0, 5: 1.0}.get(self.model)
+            if e is None:
+                raise ValueError(f"Load.{self.name}: model {self.model} is not supported (only 1, 2, 5)")
+            v_pu = max(abs(v_v) / self.v_base_v, v_low_pu)
+            return y_eq * v_v * v_pu ** (e - 2.0)
         vmag = abs(v_v)
         v_low, v_95, v_105 = (self.vlowpu * self.v_base_v, self.vminpu * self.v_base_v, self.vmaxpu * self.v_base_v)
         if self.model == 1:
@@ -579,8 +589,9 @@ def _y_matrix(net: Network, idx: dict) -> np.ndarray:
     return y
 
 
-def _load_injections(net: Network, idx: dict, n: int):
-    """The loads' node pairs (-1: ground) and the map v (node voltages, V) -> their current injections (A)."""
+def _load_injections(net: Network, idx: dict, n: int, v_low_pu: float | None = None):
+    """The loads' node pairs (-1: ground) and the map v (node voltages, V) -> their current injections (A)
+    (``v_low_pu``: see ``Load.phase_current_a``)."""
     pairs = [[(idx[(ld.bus, a)] if a else -1, idx[(ld.bus, b)] if b else -1) for a, b in ld.phase_pairs()]
              for ld in net.loads]
 
@@ -589,7 +600,7 @@ def _load_injections(net: Network, idx: dict, n: int):
         vg = np.append(v, 0.0)  # index -1 is ground
         for ld, pp in zip(net.loads, pairs, strict=True):
             for a, b in pp:
-                cur = ld.phase_current_a(vg[a] - vg[b])
+                cur = ld.phase_current_a(vg[a] - vg[b], v_low_pu)
                 if a >= 0:
                     inj[a] -= cur
                 if b >= 0:
@@ -730,7 +741,8 @@ def generator_impedance_ohm(gen, v_kv: float) -> complex:
     return complex(m.ra_pu, (m.xd1_pu + m.xq1_pu) / 2) * z_base_ohm
 
 
-def build_island_network(case=None, served=("671", "675"), text: str | None = None) -> IslandNetwork:
+def build_island_network(case=None, served=("671", "675"), text: str | None = None, *,
+                         add_case_loads: bool = False, switch_r_ohm: float | None = None) -> IslandNetwork:
     """The islanded three-phase microgrid of the paper, with the switchable loads ``served`` on.
 
     As the balanced case (``cases/ieee13_microgrid.yaml``): the substation is open, so there is no source and
@@ -740,6 +752,11 @@ def build_island_network(case=None, served=("671", "675"), text: str | None = No
     (``generator_impedance_ohm``). Loads: the DSS file's loads, by phase and connection, that belong to the
     case's loads served at this stage (fixed loads always, ``served`` of the switchable ones); the
     capacitors as in the DSS file (Cap2 at 611.3 where the balanced case lumps it at 684).
+
+    ``add_case_loads``: a served load of the case with no load in the DSS file (the paper's heavy load at 671)
+    becomes a balanced three-phase wye load of the case's P, Q and model at its bus (else it is refused).
+    ``switch_r_ohm``: the 671-692 switch as that resistance per phase instead of OpenDSS's 1e-7 ohm (the
+    dynamic model takes the balanced case's, see ``three_phase_model``).
     """
     from sim_plant.case import load_case
     from sim_plant.powerflow import topology_with
@@ -752,10 +769,16 @@ def build_island_network(case=None, served=("671", "675"), text: str | None = No
     by_case: dict[str, list[str]] = {}
     for ld in grid.loads:
         by_case.setdefault(_case_load_of(ld.name, case_names), []).append(ld.name)
+    loads = [ld for ld in grid.loads if topo.loads_on[_case_load_of(ld.name, case_names)]]
+    v_kv_case = {b.name: b.v_kv for b in case.buses}
     for name, on in topo.loads_on.items():
         if on and name not in by_case:
-            raise ValueError(f"load {name!r} of the balanced case has no load in the DSS file")
-    loads = [ld for ld in grid.loads if topo.loads_on[_case_load_of(ld.name, case_names)]]
+            if not add_case_loads:
+                raise ValueError(f"load {name!r} of the balanced case has no load in the DSS file")
+            cl = next(ld for ld in case.loads if ld.name == name)
+            loads.append(Load(name, cl.bus, [1, 2, 3, 0], "wye", cl.model, complex(cl.p_kw, cl.q_kvar) * 1e3 / 3,
+                              v_kv_case[cl.bus] * 1e3 / SQRT3))
+            by_case[name] = [name]
     branches: list[Branch] = []
     for br in grid.branches:
         # Substation open; the regulators out as in the balanced case, whose 650-632 starts at 650 (RG60 = 650,
@@ -763,6 +786,10 @@ def build_island_network(case=None, served=("671", "675"), text: str | None = No
         if br.name.lower() in ("transformer.sub", "transformer.reg1", "transformer.reg2", "transformer.reg3"):
             continue
         conds = [("650" if b == "rg60" else b, n) for b, n in br.conductors]
+        if switch_r_ohm is not None and br.name.lower() == "line.671692":
+            ys = np.eye(3) / switch_r_ohm
+            branches.append(Branch(br.name, conds, np.block([[ys, -ys], [-ys, ys]])))
+            continue
         if br.name.lower() == "line.671684":
             line = next(ln for ln in case.lines if {ln.from_bus, ln.to_bus} == {"671", "684"})
             z3, yc = _three_phase_line_from_two(codes[line.code], line.length_ft, case.f_hz)
@@ -782,6 +809,29 @@ def build_island_network(case=None, served=("671", "675"), text: str | None = No
             if (g.bus, k) not in have:
                 raise ValueError(f"generator {g.name}: bus {g.bus} has no phase {k}")
     return IslandNetwork(branches, loads, gens, grid.voltage_bases_kv, nodes, by_case)
+
+
+def _nearest_bases(net: IslandNetwork, v_noload: np.ndarray) -> dict[str, float]:
+    """Bus bases (line-to-neutral, V): the nearest of Set Voltagebases to each bus's no-load voltage."""
+    bases_v = np.array(net.voltage_bases_kv) * 1e3 / SQRT3
+    v_base: dict[str, float] = {}
+    for (b, _), v in zip(net.nodes, v_noload, strict=True):
+        v_base.setdefault(b, float(bases_v[np.argmin(np.abs(bases_v - abs(v)))]))
+    return v_base
+
+
+def island_bus_bases_v(net: IslandNetwork, case) -> dict[str, float]:
+    """The bases ``solve_island`` uses: no-load voltages with 1 p.u. balanced EMFs behind the generators."""
+    idx = net.node_index()
+    y = _y_matrix(net, idx)
+    inj = np.zeros(len(net.nodes), complex)
+    v_kv = {b.name: b.v_kv for b in case.buses}
+    rot = np.array([1, A_OP**2, A_OP])
+    for g in net.generators:
+        rows = [idx[(g.bus, k)] for k in (1, 2, 3)]
+        y[rows, rows] += 1 / g.z_ohm
+        inj[rows] += v_kv[g.bus] * 1e3 / SQRT3 * rot / g.z_ohm
+    return _nearest_bases(net, np.linalg.solve(y, inj))
 
 
 @dataclass
@@ -832,7 +882,8 @@ class IslandResult:
 
 
 def solve_island(case=None, served=("671", "675"), *, text: str | None = None, tol_a: float = 1e-5,
-                 tol: float = 1e-8, pcc_bus: str | None = None) -> IslandResult:
+                 tol: float = 1e-8, pcc_bus: str | None = None, load_v_low_pu: float | None = None,
+                 add_case_loads: bool = False, switch_r_ohm: float | None = None) -> IslandResult:
     """Islanded three-phase power flow: the generators share P and Q by rating, the PCC's positive-sequence
     voltage is 1.0 p.u. at 0 degrees (the balanced case's reference and its dispatch, paper §6.1).
 
@@ -849,6 +900,9 @@ def solve_island(case=None, served=("671", "675"), *, text: str | None = None, t
     floor of ~1e-6 A in the nodal currents (|Y| |V| eps), i.e. ~1e-9 relative in the voltages; hence ``tol_a``
     1e-5 A for the nodal solve, ``tol`` 1e-8 for the sharing ratios and the PCC voltage (p.u.), and a finite-
     difference step of 1e-5 relative (``eps`` = 1e-10, its square) in the outer solve, well above that noise.
+
+    ``load_v_low_pu``, ``add_case_loads``, ``switch_r_ohm``: the variant the dynamic model starts from (the
+    balanced case's load characteristic, see ``Load.phase_current_a``; ``build_island_network``).
     """
     import scipy.optimize as so
 
@@ -858,7 +912,7 @@ def solve_island(case=None, served=("671", "675"), *, text: str | None = None, t
     case = load_case() if case is None else case
     pcc = case.pcc_bus if pcc_bus is None else pcc_bus
     served = list(served)
-    net = build_island_network(case, served, text)
+    net = build_island_network(case, served, text, add_case_loads=add_case_loads, switch_r_ohm=switch_r_ohm)
     idx = net.node_index()
     n = len(net.nodes)
     y = _y_matrix(net, idx)
@@ -877,13 +931,9 @@ def solve_island(case=None, served=("671", "675"), *, text: str | None = None, t
             inj[rows] += yg * x[2 * k] * v_ln_gen[k] * np.exp(1j * x[2 * k + 1]) * rot
         return inj
 
-    # Bus bases: the nearest of Set Voltagebases to each bus's no-load voltage with 1 p.u. EMFs.
     v_noload = sla.lu_solve(lu, i_source(np.tile([1.0, 0.0], len(net.generators))))
-    bases_v = np.array(net.voltage_bases_kv) * 1e3 / SQRT3
-    v_base: dict[str, float] = {}
-    for (b, _), v in zip(net.nodes, v_noload, strict=True):
-        v_base.setdefault(b, float(bases_v[np.argmin(np.abs(bases_v - abs(v)))]))
-    pairs, load_inj = _load_injections(net, idx, n)
+    v_base = _nearest_bases(net, v_noload)
+    pairs, load_inj = _load_injections(net, idx, n, load_v_low_pu)
 
     state = {"v": v_noload, "mismatch": np.inf}
 
@@ -945,7 +995,8 @@ def solve_island(case=None, served=("671", "675"), *, text: str | None = None, t
         rows = [idx[c] if c[1] else -1 for c in br.conductors]
         vt = vg[rows]
         el_loss[br.name] = complex(np.sum(vt * np.conj(br.y_s @ vt)))
-    load_p = {f"Load.{ld.name}": complex(sum((vg[a] - vg[b]) * np.conj(ld.phase_current_a(vg[a] - vg[b]))
+    load_p = {f"Load.{ld.name}": complex(sum((vg[a] - vg[b]) * np.conj(ld.phase_current_a(vg[a] - vg[b],
+                                                                                             load_v_low_pu))
                                              for a, b in pp)) for ld, pp in zip(net.loads, pairs, strict=True)}
     emf = np.array([x[2 * k] * v_ln_gen[k] * np.exp(1j * x[2 * k + 1]) for k in range(len(net.generators))])
     return IslandResult(case.name, served, list(net.nodes), v, v_base, net.generators, s_gen, emf, int(sol.nfev),

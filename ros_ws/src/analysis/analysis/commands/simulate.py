@@ -7,13 +7,22 @@ def register(sub) -> None:
     p = sub.add_parser("simulate", help="offline hybrid simulation of a scenario (plant + control law + network)")
     p.add_argument("scenario", help="built-in scenario name or scenario file (.yaml)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--plant", choices=["nonlinear", "linear"], default="nonlinear")
+    p.add_argument("--plant", choices=["nonlinear", "linear", "balanced", "three_phase"], default="nonlinear",
+                   help="nonlinear (default) or linear: the scenario's plant model (its plant_model field) as it is "
+                        "or linearised; balanced or three_phase: the nonlinear plant of that model, overriding the "
+                        "scenario's plant_model")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("validate-boundary", help="simulated vs analytic stability boundary (bisection on tau)")
     p.add_argument("--h", default="0.1,0.2,0.3,0.4,0.45,0.52,0.55,0.6,0.65,0.7,0.75,0.8,0.85",
                    help="comma-separated reporting periods in s (default %(default)s)")
     p.add_argument("--case", default="ieee13_microgrid")
+    p.add_argument("--plant", choices=["balanced", "three_phase"], default="balanced",
+                   help="the nonlinear plant simulated (default %(default)s); the analytic region is always the "
+                        "balanced linear model's")
+    p.add_argument("--compare", default=None,
+                   help="a validation.json (or its directory) of another run at the same h values, put side by side "
+                        "in report.md (e.g. the balanced plant's beside the three-phase one's)")
     p.add_argument("--tol", type=float, default=1e-3, help="bisection tolerance in s (default %(default)s)")
     p.add_argument("--scan-step", type=float, default=0.05,
                    help="step in s of the simulated scan of tau over [0, --tau-max] that brackets the crossings "
@@ -36,14 +45,20 @@ def cmd_scenarios(args) -> int:
 
 
 def cmd_simulate(args) -> int:
+    import dataclasses
+
     from ..hybrid import run_scenario
     from ..run_outputs import write_run_outputs
     from ..scenario import load_scenario
     from ..verdict import run_metrics
 
     sc = load_scenario(args.scenario)
+    kind = args.plant
+    if kind in ("balanced", "three_phase"):
+        sc, kind = dataclasses.replace(sc, plant_model=kind), "nonlinear"
     print(f"simulating {sc.name}: {sc.duration_s:g} s, {len(sc.events)} events, {len(sc.phases)} cyber phase(s)")
-    result = run_scenario(sc, args.plant)
+    print(f"  plant: {sc.plant_model} ({kind})")
+    result = run_scenario(sc, kind)
     metrics = run_metrics(result)
     paths = write_run_outputs(result, metrics, args.out, plot=not args.no_plot)
     d = metrics["verdict_detail"]
@@ -82,7 +97,20 @@ def cmd_validate_boundary(args) -> int:
         raise ValueError(f"--scan-step must be > 0 (got {args.scan_step})")
     if not args.tau_max > 0 or not args.tau_max < float("inf"):
         raise ValueError(f"--tau-max must be > 0 (got {args.tau_max})")
-    settings = ValidationSettings(case=args.case, tol_s=args.tol, scan_step_s=args.scan_step)
+    settings = ValidationSettings(case=args.case, tol_s=args.tol, scan_step_s=args.scan_step, plant_model=args.plant)
+    compare = None
+    if args.compare:
+        import json
+        from pathlib import Path
+
+        cp = Path(args.compare)
+        cp = cp / "validation.json" if cp.is_dir() else cp
+        try:
+            compare = json.loads(cp.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--compare: cannot read {cp}: {exc}") from None
+        if "boundaries" not in compare:
+            raise ValueError(f"--compare: {cp} is not a validation.json (no 'boundaries')")
     short = [h for h in hs if h < settings.dt_s]
     if short:
         raise ValueError(f"--h value {short[0]:.12g} s is shorter than the integration step "
@@ -90,7 +118,7 @@ def cmd_validate_boundary(args) -> int:
     t0 = time.perf_counter()
     res = validate_boundary(hs, settings, tau_max_s=args.tau_max, workers=args.workers)
     res["wall_s"] = time.perf_counter() - t0
-    paths = write_validation_outputs(res, args.out)
+    paths = write_validation_outputs(res, args.out, compare=compare)
     paired = sum(r["difference_ms"] is not None for r in res["boundaries"])
     print(f"validated {paired} boundary crossings ({len(res['boundaries']) - paired} unpaired) at {len(hs)} "
           f"reporting periods with {res['simulations']} simulations in {res['wall_s']:.0f} s")
