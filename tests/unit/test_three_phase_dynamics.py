@@ -281,3 +281,29 @@ def test_closed_loop_factory_switch(case):
     assert isinstance(build_closed_loop(case, ["671"]).model, PlantModel)
     with pytest.raises(ValueError, match="plant_model.*'unbalanced'"):
         build_closed_loop(case, ["671"], plant_model="unbalanced")
+
+
+def test_scenario_plant_model_field():
+    from analysis.scenario import ScenarioError, parse_scenario
+
+    base = {"name": "x", "duration_s": 1.0, "cyber": {"h_s": 0.1}}
+    assert parse_scenario(base).plant_model == "balanced"
+    assert parse_scenario(dict(base, plant_model="three_phase")).plant_model == "three_phase"
+    with pytest.raises(ScenarioError, match=r"^plant_model: unknown plant model 'unbalanced'"):
+        parse_scenario(dict(base, plant_model="unbalanced"))
+
+
+def test_validation_report_puts_the_plants_and_the_paper_side_by_side():
+    from analysis.validate import validation_report_md
+
+    def res(plant, d_lo, d_up):
+        rows = [{"h_s": 0.6, "kind": "lower", "tau_analytic_s": 0.1, "tau_sim_s": 0.1 + d_lo / 1e3,
+                 "difference_ms": d_lo, "runs": 3},
+                {"h_s": 0.6, "kind": "upper", "tau_analytic_s": 0.3, "tau_sim_s": 0.3 + d_up / 1e3,
+                 "difference_ms": d_up, "runs": 3}]
+        return {"boundaries": rows, "settings": {"plant_model": plant}, "model": "m", "simulations": 6}
+
+    md = validation_report_md(res("three_phase", 2.5, -4.0), res("balanced", 0.25, 1.0))
+    assert "| 0.600 | lower | 0.1000 | 0.1025 | +2.50 | 0.1003 | +0.25 | < 10 |" in md
+    assert "| 0.600 | upper | 0.3000 | 0.2960 | -4.00 | 0.3010 | +1.00 | < 35 |" in md
+    assert "- upper: max |difference| three_phase 4.00 ms over 1 values of h; balanced 1.00 ms over 1" in md

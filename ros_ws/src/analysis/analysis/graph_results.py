@@ -256,7 +256,7 @@ def resolve_run_config(sc: Scenario):
                                "delta_v_pu": p.delta_v_pu} for p in sc.perturbations],
             "mgc_deadline_s": sc.mgc_deadline_s,
             "lc_timeout_s": None if math.isinf(sc.lc_timeout_s) else sc.lc_timeout_s,
-            "envelope": dataclasses.asdict(sc.envelope),
+            "envelope": dataclasses.asdict(sc.envelope), "plant_model": sc.plant_model,
         },
         "generators": gens,
         "participants": participants(gens),

@@ -38,7 +38,8 @@ def write_json(path: Path, data: dict) -> None:
 def write_timeseries(path: Path, t, outputs, inputs, output_names, input_names) -> None:
     cols = ["t_s"]
     for n in output_names:
-        cols.append(f"{n}_kw" if n.startswith("p_") else f"{n}_kvar" if n.startswith("q_") else f"{n}_pu")
+        cols.append(f"{n}_kw" if n.startswith("p_") else f"{n}_kvar" if n.startswith("q_") else
+                    f"{n}_pct" if n.startswith("vuf_") else f"{n}_pu")
     cols += [f"{n}_pu" for n in input_names]
     scale = np.array([1000.0 if n[:2] in ("p_", "q_") else 1.0 for n in output_names])
     with open(path, "w", newline="") as fh:

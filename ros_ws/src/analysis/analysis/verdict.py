@@ -105,7 +105,7 @@ def run_metrics(result, band_pu: float = 1e-3, rule: VerdictRule = VerdictRule()
     t, y = result.t_s, result.outputs
     names = result.output_names
     f, v = y[:, names.index("f_pcc")], y[:, names.index("v_pcc")]
-    ng = (len(names) - 2) // 2
+    ng = sum(n.startswith("p_") for n in names)  # outputs f, v, p_*, q_* (then the three-phase plant's vuf_*)
     disturbances = sorted({e.at_s for e in sc.events} | {p.at_s for p in sc.perturbations} |
                           {ph.start_s for ph in sc.phases})
     t0 = disturbances[-1] if disturbances else 0.0

@@ -75,6 +75,7 @@ class ScenarioSpec(_Strict):
     mgc_deadline_s: PositiveFloat | None = None
     lc_timeout_s: PositiveFloat | None = None
     envelope: Envelope = Envelope()
+    plant_model: Literal["balanced", "three_phase"] = "balanced"  # controllers.closed_loop.PLANT_MODELS
 
     @field_validator("envelope", mode="before")
     @classmethod

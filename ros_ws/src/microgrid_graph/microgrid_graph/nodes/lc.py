@@ -52,7 +52,8 @@ class LcNode(Reporter):
             raise SystemExit(f"{self.name}: parameter generator must be one of {self.cfg.generators} (got {gen!r})")
         self.lead_s = float(self.node.declare_parameter("lead_s", default_lc_lead_s(self.cfg.scenario.dt_s)).value)
         self.generator = self.source = gen
-        params = build_closed_loop(self.cfg.scenario.case, self.cfg.scenario.loads).params
+        sc = self.cfg.scenario
+        params = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params
         self.i = params.generators.index(gen)
         self.reorder = self.cfg.phases[0].reorder  # as the offline simulator: the first phase's policy
         self.lc = LocalController(params, gen, self.cfg.lc_timeout_s, self.cfg.phases[0].h_s,

@@ -64,8 +64,8 @@ class MgcNode(Participant):
         from microgrid_interfaces.msg import Command, LossNotice, Measurement
 
         self._Command = Command
-        params = build_closed_loop(self.cfg.scenario.case, self.cfg.scenario.loads).params
         sc = self.cfg.scenario
+        params = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params
         self.core = SampleSets(params, self.cfg.sources, [(ph.start_s, ph.h_s) for ph in self.cfg.phases],
                                sc.mgc_deadline_s, [(p.at_s, p.delta_f_pu, p.delta_v_pu) for p in sc.perturbations])
         self.sources = self.cfg.sources

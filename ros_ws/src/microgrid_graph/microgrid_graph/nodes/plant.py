@@ -90,7 +90,7 @@ class PlantNode(GraphNode):
             raise SystemExit(f"plant: rate must be > 0 (got {self.rate})")
         self.max_rate = self.cfg.clock.max_rate  # lockstep: a cap on the pace, None for none
         sc = self.cfg.scenario
-        loop = build_closed_loop(sc.case, sc.loads)
+        loop = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model)
         case, model, op = loop.case, loop.model, loop.op
         self.model = model
         self.sim = Simulator(model, dt_s=sc.dt_s, op=op)
