@@ -130,3 +130,31 @@ def test_singular_impedance_names_the_line():
                    "~ rmatrix = (1 | 1 1 ) \n~ xmatrix = (1 | 1 1 ) \n~ units=mi \nNew linecode.mtx604")
     with pytest.raises(ValueError, match=r"Line\.632645: the series impedance matrix is singular"):
         tp.build_network(text)
+
+
+def test_load_on_a_missing_phase_names_the_load():
+    text = _edited("New Load.652 Bus1=652.1 ", "New Load.652 Bus1=652.2 ")
+    with pytest.raises(ValueError, match=r"Load\.652: bus 652 has no phase 2"):
+        tp.build_network(text)
+
+
+def test_capacitor_on_a_missing_phase_names_the_capacitor():
+    text = _edited("Bus1=611.3 phases=1 kVAR=100", "Bus1=611.1 phases=1 kVAR=100")
+    with pytest.raises(ValueError, match=r"Capacitor\.cap2: bus 611 has no phase 1"):
+        tp.build_network(text)
+
+
+def test_generator_bus_missing_a_phase_names_the_generator():
+    text = _edited("New Line.671680    Phases=3 Bus1=671.1.2.3    Bus2=680.1.2.3  LineCode=mtx601",
+                   "New Line.671680    Phases=2 Bus1=671.1.3    Bus2=680.1.3  LineCode=mtx604")
+    with pytest.raises(ValueError, match=r"generator G2: bus 680 has no phase 2"):
+        tp.build_island_network(text=text)
+
+
+def test_dynamic_model_reports_bad_feeder_data():
+    from sim_plant.case import load_case
+    from sim_plant.three_phase_model import ThreePhasePlantModel
+
+    text = _edited("Bus2=645.3.2    LineCode=mtx603", "Bus2=645.3.2    LineCode=mtx699")
+    with pytest.raises(ValueError, match=r"Line\.632645: linecode mtx699 is not defined"):
+        ThreePhasePlantModel(load_case(), text=text)

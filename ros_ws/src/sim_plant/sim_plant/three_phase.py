@@ -544,6 +544,22 @@ def build_network(text: str | None = None, *, fixed_taps: bool = True) -> Networ
         for side in ("bus1", "bus2"):
             b, nodes = _bus(p.get(side, ""), nph, nph)
             known.setdefault(b, set(n for n in nodes if n))
+    line_buses = {b for c in line_cmds for side in ("bus1", "bus2")
+                  for b in [_bus({k: v for k, v in c.props}.get(side, ""), 1, 1)[0]]}
+    for br in branches:  # a capacitor names its phases itself: check them against the lines at its bus
+        if br.name.startswith("Capacitor.") and br.conductors[0][0] in line_buses:
+            bus = br.conductors[0][0]
+            have = set()
+            for c in line_cmds:
+                p = {k: v for k, v in c.props}
+                nph = int(_num(p.get("phases", "3")))
+                for side in ("bus1", "bus2"):
+                    b, nodes = _bus(p.get(side, ""), nph, nph)
+                    if b == bus:
+                        have |= {n for n in nodes if n}
+            missing = [n for b, n in br.conductors if n and n not in have]
+            if missing:
+                raise ValueError(f"{br.name}: bus {bus} has no phase {missing[0]} (its lines have {sorted(have)})")
     for c in line_cmds:
         branches.append(_line(c, codes, known, f_hz))
     for ld in loads:
@@ -792,6 +808,8 @@ def build_island_network(case=None, served=("671", "675"), text: str | None = No
             continue
         if br.name.lower() == "line.671684":
             line = next(ln for ln in case.lines if {ln.from_bus, ln.to_bus} == {"671", "684"})
+            if line.code not in codes:
+                raise ValueError(f"{br.name}: linecode {line.code} (of the case's line {line.name}) is not defined")
             z3, yc = _three_phase_line_from_two(codes[line.code], line.length_ft, case.f_hz)
             ys = np.linalg.inv(z3)
             y = np.block([[ys + yc / 2, -ys], [-ys, ys + yc / 2]])
