@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.sparse as sp
 
 from . import three_phase as tp
 from .case import Case
@@ -52,6 +53,13 @@ _POS_SET = np.array([1.0, A_OP**2, A_OP])  # phases a, b, c of a positive-sequen
 def _real_form(m: np.ndarray) -> np.ndarray:
     """[[Re, -Im], [Im, Re]]: the complex matrix acting on [Vr; Vi]."""
     return np.block([[m.real, -m.imag], [m.imag, m.real]])
+
+
+def _sparse(m: np.ndarray) -> sp.csr_matrix:
+    # Sparse (the feeder is radial): besides fewer flops, no product is large enough for OpenBLAS to start its
+    # threads, which on a loaded machine cost several times the product itself (measured: CPU time x5 with
+    # the dense matrices of this model; the balanced model's are below OpenBLAS's threshold).
+    return sp.csr_matrix(m)
 
 
 def _seq_rows(rows: list[int], n: int, seq: int) -> np.ndarray:
@@ -86,16 +94,14 @@ class ThreePhasePlantModel(PlantModel):
         self.gen_rows = [[idx[(g.bus, k)] for k in (1, 2, 3)] for g in case.generators]
         self.pcc_rows = [idx[(case.pcc_bus, k)] for k in (1, 2, 3)]
         m1 = np.array([_seq_rows(r, n, 1) for r in self.gen_rows])
-        self._M1 = _real_form(m1)                    # [Vr1; Vi1] of the machines
-        self._M20 = _real_form(np.array([_seq_rows(r, n, s) for s in (2, 0) for r in self.gen_rows]))
-        p = _seq_rows(self.pcc_rows, n, 1)
-        self._pcc1_r, self._pcc1_i = np.concatenate([p.real, -p.imag]), np.concatenate([p.imag, p.real])
+        self._M1 = _sparse(_real_form(m1))                    # [Vr1; Vi1] of the machines
+        self._M20 = _sparse(_real_form(np.array([_seq_rows(r, n, s) for s in (2, 0) for r in self.gen_rows])))
+        self._Mpcc = _sparse(_real_form(_seq_rows(self.pcc_rows, n, 1)[None, :]))  # [Vr1; Vi1] at the PCC
         buses = sorted({b for b, _ in net.nodes})
         self.three_phase_buses = [b for b in buses if all((b, k) in idx for k in (1, 2, 3))]
         rows3 = [[idx[(b, k)] for k in (1, 2, 3)] for b in self.three_phase_buses]
-        self._Mvuf = _real_form(np.array([_seq_rows(r, n, s) for s in (1, 2) for r in rows3]))
+        self._Mvuf = _sparse(_real_form(np.array([_seq_rows(r, n, s) for s in (1, 2) for r in rows3])))
         self._yg_pu = np.array([self._z_base(g.bus) / g.z_ohm for g in net.generators])
-        self._pcc = None
 
     def generator_nodes(self) -> np.ndarray:
         return np.array(self.gen_rows).ravel()
@@ -197,8 +203,8 @@ class ThreePhasePlantModel(PlantModel):
         W[n:, 2 * n + 2 * ng + m:] = -C.T
         y0 = np.array(nl_y, complex)
         Cy = y0[:, None] * C
-        self._W, self._Ml = W, _real_form(Cy) if m else np.zeros((0, 2 * n))
-        self._Cv = np.block([[C, np.zeros_like(C)], [np.zeros_like(C), C]])
+        self._W, self._Ml = _sparse(W), _sparse(_real_form(Cy) if m else np.zeros((0, 2 * n)))
+        self._Cv = _sparse(np.block([[C, np.zeros_like(C)], [np.zeros_like(C), C]]))
         self._kappa2 = np.array(nl_k) ** 2
         self._load_e = 0.5 * np.array(nl_e) - 1.0
         self._load_e2 = self._load_e[:, None]
@@ -230,10 +236,11 @@ class ThreePhasePlantModel(PlantModel):
     def pcc_angle(self, y):
         ref = self.theta_ref
         cr, sr = math.cos(ref), math.sin(ref)
+        v = _mul(self._Mpcc, y)
         if y.ndim == 1 and y.dtype == np.float64:
-            vr, vi = float(self._pcc1_r @ y), float(self._pcc1_i @ y)
+            vr, vi = float(v[0]), float(v[1])
             return ref + math.atan((vi * cr - vr * sr) / (vr * cr + vi * sr))
-        vr, vi = self._pcc1_r @ y, self._pcc1_i @ y
+        vr, vi = v[0], v[1]
         return ref + np.arctan((vi * cr - vr * sr) / (vr * cr + vi * sr))
 
     def outputs(self, x, y):
@@ -243,7 +250,8 @@ class ThreePhasePlantModel(PlantModel):
         _, _, vd, vq, i_d, i_q, _, _ = self._machine(x, y, P)
         s = P["s"]
         ng = self.ng
-        vpcc = np.sqrt((self._pcc1_r @ y) ** 2 + (self._pcc1_i @ y) ** 2)
+        v = _mul(self._Mpcc, y)
+        vpcc = np.sqrt(v[0] ** 2 + v[1] ** 2)
         v20 = _mul(self._M20, y)
         h = v20.shape[0] // 2
         sq = v20[:h] ** 2 + v20[h:] ** 2
@@ -305,5 +313,6 @@ class ThreePhasePlantModel(PlantModel):
         vt = v1[:ng] + 1j * v1[ng:]
         i1 = self._yg_pu * (e1 - vt)  # system base
         s_m = vt * np.conj(i1) / self.s_ratio  # machine base
-        theta_pcc = float(np.angle(complex(self._pcc1_r @ y, self._pcc1_i @ y)))
+        vp = self._Mpcc @ y
+        theta_pcc = float(np.angle(complex(vp[0], vp[1])))
         return self._initialise_machines(y, vt, s_m, theta_pcc)
