@@ -94,7 +94,7 @@ def test_initial_point_is_an_equilibrium(case, served):
     f, g = m.fg(op.x, op.y, op.u)
     print(f"stage {served}: max|f| {np.abs(f).max():.2e}, max|g| {np.abs(g).max():.2e}")
     assert np.abs(f).max() < 1e-8
-    assert np.abs(g).max() < 1e-9  # the switch's 1.7e5 p.u. admittance times rounding: ~4e-11 measured
+    assert np.abs(g).max() < 1e-9  # the switch's 1.7e5 p.u. admittance times rounding: <= 7.7e-11 measured
     sim = Simulator(m, op=op)  # re-solves the network at t = 0 to 1e-10
     assert np.abs(m.f(sim.state.x, sim.state.y, op.u)).max() < 1e-8
     sim.advance(op.u, 2.0)
