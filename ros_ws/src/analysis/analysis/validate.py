@@ -279,8 +279,9 @@ def validation_report_md(res: dict, compare: dict | None = None) -> str:
         if compare is not None:
             cands = cmp_rows.get((h, kind), [])
             ta = b["tau_analytic_s"]
-            c = min(cands, key=lambda x: abs((x["tau_analytic_s"] or x["tau_sim_s"] or 0) - (ta or b["tau_sim_s"])),
-                    default=None)
+            # the other run's row for the same analytic crossing (an unpaired row has no counterpart)
+            c = None if ta is None else min((x for x in cands if x["tau_analytic_s"] is not None),
+                                            key=lambda x: abs(x["tau_analytic_s"] - ta), default=None)
             row += f" {fmt(c and c['tau_sim_s'], '.4f')} | {fmt(c and c.get('difference_ms'), '+.2f')} |"
         row += f" < {PAPER_MAX_DIFFERENCE_MS[kind]:g} |"
         lines.append(row)
