@@ -307,3 +307,29 @@ def test_validation_report_puts_the_plants_and_the_paper_side_by_side():
     assert "| 0.600 | lower | 0.1000 | 0.1025 | +2.50 | 0.1003 | +0.25 | < 10 |" in md
     assert "| 0.600 | upper | 0.3000 | 0.2960 | -4.00 | 0.3010 | +1.00 | < 35 |" in md
     assert "- upper: max |difference| three_phase 4.00 ms over 1 values of h; balanced 1.00 ms over 1" in md
+
+
+def test_simulate_cli_plant_override(tmp_path, capsys):
+    import json
+
+    from analysis.cli import main
+
+    sc = tmp_path / "short.yaml"
+    sc.write_text("name: short\ncase: ieee13_microgrid\nduration_s: 3\ncyber: {h_s: 0.43, down: {delay_s: 0.31}}\n"
+                  "events:\n  - {at_s: 1, event: restore_671}\n")
+    assert main(["simulate", str(sc), "--plant", "three_phase", "--out", str(tmp_path / "out"), "--no-plot"]) == 0
+    assert "plant: three_phase (nonlinear)" in capsys.readouterr().out
+    header = (tmp_path / "out" / "timeseries.csv").read_text().splitlines()[0]
+    assert "vuf_675_pct" in header
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())
+
+
+def test_validate_boundary_cli_refuses_a_bad_compare_file(tmp_path, capsys):
+    from analysis.cli import main
+
+    bad = tmp_path / "validation.json"
+    bad.write_text("{}")
+    rc = main(["validate-boundary", "--plant", "three_phase", "--h", "0.4", "--compare", str(bad),
+               "--out", str(tmp_path / "v")])
+    assert rc != 0
+    assert "--compare" in capsys.readouterr().err
