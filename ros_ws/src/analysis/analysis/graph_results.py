@@ -254,7 +254,7 @@ def resolve_run_config(sc: Scenario):
             "events": [{"at_s": e.at_s, "event": e.event} for e in sc.events],
             "perturbations": [{"at_s": p.at_s, "kind": p.kind, "delta_f_pu": p.delta_f_pu,
                                "delta_v_pu": p.delta_v_pu} for p in sc.perturbations],
-            "mgc_deadline_s": sc.mgc_deadline_s,
+            "mgc_deadline_s": sc.mgc_deadline_s, "mgc_pi": sc.mgc_pi,
             "lc_timeout_s": None if math.isinf(sc.lc_timeout_s) else sc.lc_timeout_s,
             "envelope": dataclasses.asdict(sc.envelope),
         },

@@ -237,6 +237,10 @@ def run_scenario(scenario: Scenario, plant_kind: str = "nonlinear", progress: bo
 
     loop = build_closed_loop(scenario.case, scenario.loads)
     case, model, op, params = loop.case, loop.model, loop.op, loop.params
+    if scenario.mgc_pi is not None:  # the scenario's MGC tuning (mgc.pi) instead of the case's
+        from dataclasses import replace
+
+        params = replace(params, **scenario.mgc_pi)
     for i, ev in enumerate(scenario.events):
         if ev.event not in case.events:
             from .scenario import ScenarioError

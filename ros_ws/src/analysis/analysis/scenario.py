@@ -26,6 +26,7 @@ class ScenarioError(ValueError):
 
 
 PERTURBATIONS = ("integrator_kick",)
+PI_GAINS = ("kp_f", "ki_f", "kp_v", "ki_v")  # mgc.pi: the MGC's PI gains (controllers.control_law.ControlParams)
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,8 @@ class Scenario:
     perturbations: tuple[Perturbation, ...] = ()
     loads: tuple[str, ...] | None = None
     mgc_deadline_s: float | None = None     # compute an incomplete sample set this long after t_k
+    # mgc.pi: the MGC's PI gains {kp_f, ki_f, kp_v, ki_v} instead of the case's (None: the case's)
+    mgc_pi: dict[str, float] | None = None
     lc_timeout_s: float = math.inf          # LC fallback when commands stop for this long
     envelope: Envelope = Envelope()         # the LCs' physical limits (clamps)
     source: str = ""
@@ -215,7 +218,14 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
         perts.append(Perturbation(at, pt["kind"],
                                   _num(f"{pp}.delta_f_pu", pt.get("delta_f_pu", 0.0)),
                                   _num(f"{pp}.delta_v_pu", pt.get("delta_v_pu", 0.0))))
-    mgc = _mapping("mgc", top.get("mgc", {}) or {}, {"deadline_s"})
+    mgc = _mapping("mgc", top.get("mgc", {}) or {}, {"deadline_s", "pi"})
+    mgc_pi = None
+    if mgc.get("pi") is not None:
+        pi = _mapping("mgc.pi", mgc["pi"], set(PI_GAINS))
+        missing = [g for g in PI_GAINS if g not in pi]
+        if missing:
+            raise ScenarioError(f"mgc.pi.{missing[0]}", f"required when mgc.pi is given (gains: {', '.join(PI_GAINS)})")
+        mgc_pi = {g: _num(f"mgc.pi.{g}", pi[g], nonneg=True) for g in PI_GAINS}
     lc = _mapping("lc", top.get("lc", {}) or {}, {"command_timeout_s", "envelope"})
     envelope = parse_envelope("lc.envelope", lc.get("envelope"))
     loads = top.get("loads")
@@ -229,6 +239,7 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
         perturbations=tuple(perts), loads=None if loads is None else tuple(str(x) for x in loads),
         mgc_deadline_s=(None if mgc.get("deadline_s") is None
                         else _num("mgc.deadline_s", mgc["deadline_s"], positive=True)),
+        mgc_pi=mgc_pi,
         lc_timeout_s=_num("lc.command_timeout_s", lc.get("command_timeout_s", math.inf), positive=True)
         if "command_timeout_s" in lc else math.inf,
         envelope=envelope,

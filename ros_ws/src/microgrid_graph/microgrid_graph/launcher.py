@@ -39,6 +39,7 @@ from pathlib import Path
 
 from . import domain as domains
 from .auth import KeyFileError, create_key_file, load_key_file
+from .contract import CONTRACT_FILE, CONTRACT_VERSION, build_contract, write_contract
 from .hosts import HostsError, NetnsHosts, load_hosts_file, per_node, remove_stale
 from .names import LINK, MGC, PCC_REPORTER, PLANT, lc_name, recorded_topics
 from .run_config import AuthSpec, ClockSpec, RunConfig, Timeouts
@@ -67,6 +68,20 @@ EXIT_FAILED, EXIT_DIVERGED, EXIT_INTERRUPTED = 1, 4, 130
 RESPAWNABLE = (MGC,)
 RESPAWN_ENV = "MGNCS_RESPAWN"
 MAX_RESPAWNS = 10
+# --external: wall seconds the plant waits for every participant (ours and the external ones) to be READY.
+# A person starts the external nodes by hand after reading the launcher's instructions: two minutes.
+DEFAULT_JOIN_TIMEOUT_S = 120.0
+
+
+def parse_external(specs: list[str] | None) -> list[str]:
+    """``["mgc", "lc_G1,lc_G2"]`` -> ["mgc", "lc_G1", "lc_G2"] (repeatable or comma-separated)."""
+    out: list[str] = []
+    for spec in specs or []:
+        for name in spec.split(","):
+            name = name.strip()
+            if name and name not in out:
+                out.append(name)
+    return out
 
 
 def parse_respawn(specs: list[str] | None) -> dict[str, float]:
@@ -192,7 +207,8 @@ class GraphRun:
                  rate: float | None = None, domain_id: int | None = None, isolation: bool = True, record: bool = True,
                  timeouts: dict | None = None, rt_priority: int = DEFAULT_RT_PRIORITY, auth: bool = True,
                  key_file: Path | None = None, overwrite: bool = True, summarise=None, log=print,
-                 respawn: dict[str, float] | None = None, hosts: str | None = None):
+                 respawn: dict[str, float] | None = None, hosts: str | None = None,
+                 external: list[str] | None = None, join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S):
         if clock not in CLOCK_MODES:
             raise LaunchError(f"--clock must be one of {', '.join(CLOCK_MODES)} (got {clock!r})")
         if rate is not None and not (math.isfinite(rate) and rate > 0):
@@ -213,6 +229,17 @@ class GraphRun:
             if not (math.isfinite(d) and d >= 0):
                 raise LaunchError(f"--respawn {n}:{d}: the delay must be >= 0 s")
         self.respawn = respawn
+        self.external = list(external or [])
+        for n in self.external:
+            if n not in base.participants:
+                raise LaunchError(f"--external {n}: not a participant of this run (participants: "
+                                  f"{', '.join(base.participants)}; the plant and the recorder stay ours)")
+            if n in respawn:
+                raise LaunchError(f"--external {n} and --respawn {n}: the launcher cannot restart a node it did "
+                                  "not start")
+        if not (math.isfinite(join_timeout_s) and join_timeout_s > 0):
+            raise LaunchError(f"--join-timeout-s must be a positive number of seconds (got {join_timeout_s})")
+        self.join_timeout_s = float(join_timeout_s)
         self.gaps: list[dict] = []
         self.base, self.scenario_raw = base, scenario_raw
         self.name = base.scenario.name
@@ -247,15 +274,21 @@ class GraphRun:
             auth = AuthSpec(enabled=False)
         else:
             auth = AuthSpec(enabled=True, key_file=str(self.key_file) if self.key_file else KEY_FILE)
+        timeouts = dict(self.timeouts)
+        if self.external:
+            timeouts.setdefault("startup_s", self.join_timeout_s)  # the plant waits this long for every READY
         return self.base.model_copy(update={
             "clock": ClockSpec(mode=self.clock, rate=self.rate, max_rate=self.max_rate), "output_dir": str(self.out),
-            "timeouts": Timeouts(**self.timeouts), "recorder": self.record, "auth": auth})
+            "timeouts": Timeouts(**timeouts), "recorder": self.record, "auth": auth})
 
     def _write_inputs(self) -> RunConfig:
         cfg = self.config()
         if cfg.auth.enabled and self.key_file is None:
             create_key_file(self.out / KEY_FILE)
         cfg.dump(self.out / "run_config.json")
+        # every run has its contract (the values an external participant reads), not only --external ones
+        write_contract(self.out / CONTRACT_FILE, build_contract(
+            cfg, -1 if self.domain_id is None else self.domain_id, self.external, self.isolation))
         (self.out / "scenario.json").write_text(json.dumps(self.scenario_raw, indent=2, default=str))
         return cfg
 
@@ -317,7 +350,27 @@ class GraphRun:
             plan.append(NodeProc(n, self._argv(NODE_MODULES["lc"], n, ["-p", f"generator:={g}"]), logs / f"{n}.log"))
         plant_extra = ["-p", f"clock:={self.clock}", "-p", f"rate:={float(self.rate)!r}"]
         plan.append(NodeProc(PLANT, self._argv(NODE_MODULES[PLANT], PLANT, plant_extra), logs / f"{PLANT}.log"))
-        return plan
+        return [n for n in plan if n.name not in self.external]
+
+    def external_instructions(self) -> list[str]:
+        """What the user must start for each external participant (printed before the run starts)."""
+        if not self.external:
+            return []
+        contract = self.out / CONTRACT_FILE
+        env = [f"ROS_DOMAIN_ID={self.domain_id}", "RMW_IMPLEMENTATION=rmw_fastrtps_cpp"]
+        if self.isolation:
+            env.append("ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+        key = ("authentication off" if not self.auth else
+               f"key file {self.key_file or self.out / KEY_FILE} (keyed BLAKE2s, docs/participant_contract.md)")
+        lines = [f"  waiting for external participant(s) {', '.join(self.external)} (contract {CONTRACT_VERSION}); "
+                 f"start them within {self.join_timeout_s:g} s:",
+                 f"    export {' '.join(env)}"]
+        for n in self.external:
+            lines.append(f"    YOUR_{n.upper()}_NODE --ros-args -r __node:={n} -p contract:={contract}"
+                         f"   # reads {contract.name}; {key}")
+        lines.append(f"    (example: {sys.executable} examples/external_mgc/external_mgc.py --ros-args "
+                     f"-p contract:={contract})" if MGC in self.external else "")
+        return [x for x in lines if x]
 
     def _start(self, np_: NodeProc, env: dict, append: bool = False) -> None:
         np_.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -340,7 +393,7 @@ class GraphRun:
             "isolation": self.isolation, "authentication": self.auth, "out_dir": str(self.out),
             "hosts": None if self.netns is None else {**self.netns.plan.to_dict(), "namespaces": {
                 h: self.netns.ns(h) for h in self.netns.plan.hosts}},
-            "launcher_pid": os.getpid(),
+            "launcher_pid": os.getpid(), "contract": CONTRACT_VERSION, "external": self.external,
             "started_unix_s": time.time() - (time.monotonic() - self.t0),
             "nodes": {n.name: {"pid": n.pid, "argv": n.argv, "log": str(n.log_path), "exit_status": n.rc,
                                "exit": describe_exit(n.rc) if n.proc else "not started"}
@@ -449,6 +502,8 @@ class GraphRun:
             f" (at most x{self.max_rate:g})" if self.max_rate is not None else ""
         self.log(f"mgncs run {self.name}: {cfg.scenario.duration_s:g} s, {self.clock}{pace}, "
                  f"ROS_DOMAIN_ID={self.domain_id} ({iso}), {auth}, out {self.out}")
+        for line in self.external_instructions():
+            self.log(line)
         status, message, code = "completed", "", 0
         try:
             for np_ in plan:
@@ -469,6 +524,8 @@ class GraphRun:
             n = exc.node
             status, code = "failed", EXIT_FAILED
             message = f"node {n.name} (pid {n.pid}) {describe_exit(n.rc)}"
+            if n.name == PLANT:
+                message += self._plant_reason()
             self.log(f"mgncs run: {message}; stopping the others")
             self._stop([x for x in self.nodes if x != n.name])
         except KeyboardInterrupt:
@@ -619,6 +676,28 @@ class GraphRun:
             for key in ("down", "restarted"):
                 w = g.get(f"{key}_wall_unix_s")
                 g[f"{key}_sim_s"] = None if w is None else (w - epoch) * self.rate
+
+    def _plant_reason(self) -> str:
+        """Why the plant stopped (its status, or the last line of its log), naming the external
+        participants that did not join or stopped answering."""
+        reason = ""
+        try:
+            st = json.loads((self.out / "nodes" / "plant.json").read_text()).get("status", "")
+            reason = st if st.startswith("aborted") else ""
+        except (OSError, ValueError, AttributeError):
+            pass
+        if not reason:
+            try:
+                lines = [x for x in self.nodes[PLANT].log_path.read_text(errors="replace").splitlines() if x.strip()]
+                reason = next((x for x in reversed(lines) if "plant:" in x), lines[-1] if lines else "")
+            except OSError:
+                pass
+        ext = [x for x in self.external if x in reason]
+        if ext and "not ready" in reason:
+            reason = f"external participant(s) {', '.join(ext)} did not join: {reason}"
+        elif ext and "stalled" in reason:
+            reason = f"external participant(s) {', '.join(ext)} stopped answering: {reason}"
+        return f": {reason.strip()}" if reason else ""
 
     def _plant_status(self) -> tuple[str, str, int]:
         try:

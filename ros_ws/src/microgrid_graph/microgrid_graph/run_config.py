@@ -73,6 +73,7 @@ class ScenarioSpec(_Strict):
     events: list[EventAt] = []
     perturbations: list[PerturbationAt] = []
     mgc_deadline_s: PositiveFloat | None = None
+    mgc_pi: dict[Literal["kp_f", "ki_f", "kp_v", "ki_v"], NonNegFloat] | None = None  # the MGC's PI gains
     lc_timeout_s: PositiveFloat | None = None
     envelope: Envelope = Envelope()
 

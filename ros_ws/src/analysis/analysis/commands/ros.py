@@ -42,6 +42,14 @@ def register(sub) -> None:
                    help="run the nodes on separate network hosts: per-node (every node its own Linux network "
                    "namespace on a private bridge; needs root) or a hosts file (node -> host, host -> address; "
                    "docs/ros_graph.md). DDS then runs over UDP with unicast discovery")
+    p.add_argument("--external", action="append", default=None, metavar="NODE[,NODE...]",
+                   help="do not start NODE (mgc, lc_G1, ..., pcc_reporter, cyber_link): an external implementation "
+                   "takes its place and joins the run (docs/participant_contract.md); repeatable or comma list")
+    p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
+                   help="with --external: wall seconds to wait for every participant to join (default 120)")
+    p.add_argument("--round-timeout-s", type=float, default=None, metavar="S",
+                   help="lockstep: wall seconds a round may take before the run ends naming the participants "
+                   "that did not answer (default 60)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="realtime: SCHED_FIFO priority for the reporters, the cyber link and the MGC, if the "
                    "system permits it (default 10; 0: normal scheduling)")
@@ -113,7 +121,7 @@ def register(sub) -> None:
 def cmd_run(args) -> int:
     from functools import partial
 
-    from microgrid_graph.launcher import GraphRun, LaunchError, parse_respawn
+    from microgrid_graph.launcher import DEFAULT_JOIN_TIMEOUT_S, GraphRun, LaunchError, parse_external, parse_respawn
 
     from ..cli import UserError
     from ..graph_results import resolve_run_config, summarise_run
@@ -123,11 +131,15 @@ def cmd_run(args) -> int:
     try:
         sched = {} if args.rt_priority is None else {"rt_priority": args.rt_priority}
         respawn = parse_respawn(args.respawn)
+        timeouts = {} if args.round_timeout_s is None else {"round_s": args.round_timeout_s}
+        if args.round_timeout_s is not None and not args.round_timeout_s > 0:
+            raise UserError(f"--round-timeout-s must be > 0 (got {args.round_timeout_s})")
+        join = DEFAULT_JOIN_TIMEOUT_S if args.join_timeout_s is None else args.join_timeout_s
         run = GraphRun(resolve_run_config(sc), sc.raw, Path(args.out), clock=args.clock, rate=args.rate,
                        domain_id=args.domain_id, isolation=not args.no_isolation, record=not args.no_record,
                        auth=not args.no_auth, key_file=args.key_file, overwrite=not args.no_overwrite,
                        summarise=partial(summarise_run, plots=not args.no_plot), respawn=respawn, hosts=args.hosts,
-                       **sched)
+                       external=parse_external(args.external), join_timeout_s=join, timeouts=timeouts, **sched)
         if args.prepare_only:
             _print_plan(run.prepare(), args)
             return 0

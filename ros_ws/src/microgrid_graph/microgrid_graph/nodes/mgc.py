@@ -24,6 +24,7 @@ references the LCs report holding (the Measurement's ``omega_ref_pu``, ``v_ref_p
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -66,6 +67,8 @@ class MgcNode(Participant):
         self._Command = Command
         params = build_closed_loop(self.cfg.scenario.case, self.cfg.scenario.loads).params
         sc = self.cfg.scenario
+        if sc.mgc_pi is not None:  # the scenario's tuning (mgc.pi), as the offline simulator's
+            params = dataclasses.replace(params, **sc.mgc_pi)
         self.core = SampleSets(params, self.cfg.sources, [(ph.start_s, ph.h_s) for ph in self.cfg.phases],
                                sc.mgc_deadline_s, [(p.at_s, p.delta_f_pu, p.delta_v_pu) for p in sc.perturbations])
         self.sources = self.cfg.sources
