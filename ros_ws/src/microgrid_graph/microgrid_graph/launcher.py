@@ -29,6 +29,7 @@ import ctypes
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -696,7 +697,9 @@ class GraphRun:
         if ext and "not ready" in reason:
             reason = f"external participant(s) {', '.join(ext)} did not join: {reason}"
         elif ext and "stalled" in reason:
-            reason = f"external participant(s) {', '.join(ext)} stopped answering: {reason}"
+            m = re.search(r"step (\d+) stalled for (\S+) s", reason)
+            at = f" at step {m.group(1)} (no DONE within the round timeout, {m.group(2)} s)" if m else ""
+            reason = f"external participant(s) {', '.join(ext)} stopped answering{at}; {reason}"
         return f": {reason.strip()}" if reason else ""
 
     def _plant_status(self) -> tuple[str, str, int]:
