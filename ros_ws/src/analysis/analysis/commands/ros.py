@@ -68,6 +68,22 @@ def register(sub) -> None:
                    "--out, a run directory whose nodes ran elsewhere")
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("check-participant", help="check an external participant against the participant contract: "
+                       "a short scripted lockstep exchange, the bench playing every other role; a report of each "
+                       "rule kept or broken (DIR/conformance.json, .md); exit 1 if a rule is broken")
+    p.add_argument("name", help="the role under test (mgc)")
+    p.add_argument("--out", required=True, help="directory for contract.json, run.key and the report (new or empty)")
+    p.add_argument("--scenario", default="restoration", help="scenario whose case and generators the script uses "
+                   "(its cyber settings are the script's; default %(default)s)")
+    p.add_argument("--steps", type=int, default=12, help="lockstep steps of the script (default %(default)s)")
+    p.add_argument("--deadline-s", type=float, default=2.0,
+                   help="wall seconds a DONE may take after its STEP (default %(default)s)")
+    p.add_argument("--join-timeout-s", type=float, default=120.0,
+                   help="wall seconds to wait for the node's READY (default %(default)s)")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a free one, locked)")
+    p.add_argument("--no-isolation", action="store_true", help="do not restrict discovery to localhost")
+    p.set_defaults(func=cmd_check_participant)
+
     p = sub.add_parser("keygen", help="create an authentication key file (64 hex digits, mode 0600) for --key-file: "
                        "the same key on every host of a deployment")
     p.add_argument("file")
@@ -151,6 +167,23 @@ def cmd_run(args) -> int:
     except LaunchError as exc:
         raise UserError(str(exc)) from None
     return outcome.exit_code
+
+
+def cmd_check_participant(args) -> int:
+    from microgrid_graph.conformance import CheckError, check_participant
+
+    from ..cli import UserError
+    from ..graph_results import resolve_run_config
+    from ..scenario import load_scenario
+
+    cfg = resolve_run_config(load_scenario(args.scenario))
+    try:
+        res = check_participant(args.name, cfg, Path(args.out), steps=args.steps, deadline_s=args.deadline_s,
+                                join_timeout_s=args.join_timeout_s, domain_id=args.domain_id,
+                                isolation=not args.no_isolation)
+    except CheckError as exc:
+        raise UserError(str(exc)) from None
+    return 0 if res.passed else 1
 
 
 def cmd_keygen(args) -> int:
