@@ -19,6 +19,7 @@ import yaml
 from analysis.graph_results import load_trajectory
 from analysis.hybrid import run_scenario
 from analysis.scenario import load_scenario
+from analysis.verdict import run_metrics
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -107,16 +108,19 @@ def test_external_mgc_lockstep_equals_offline_with_its_gains(ros_env, ros_procs,
 
 
 def test_external_mgc_realtime_completes_with_delay_statistics(ros_env, ros_procs, tmp_path):
-    sc = _scenario(tmp_path, name="restoration_ext_rt", duration_s=12)
+    # 8 s, 671 picked up at 2 s: the verdict's 10 s window then sees the pick-up and its decay
+    sc = _scenario(tmp_path, name="restoration_ext_rt", duration_s=8, events=[{"at_s": 2, "event": "restore_671"}])
     out = tmp_path / "rt"
     rc, log, ex_log, wall = run_with_external(ros_env, ros_procs, sc, out, "--clock", "realtime", "--rate", "1")
     assert rc == 0, f"exit status {rc}\n{log}\n--- example\n{ex_log}"
     s = json.loads((out / "summary.json").read_text())
     r = s["ros"]
     assert r["clock"] == "realtime" and r["status"] == "completed"
-    assert s["verdict"] in ("stable", "unstable") and s["verdict_detail"]
+    # the verdict of the offline simulator for this scenario (sigma = -0.49 1/s: far from the boundary, so the
+    # realtime graph's extra milliseconds of delay do not change it)
+    assert s["verdict"] == run_metrics(run_scenario(load_scenario(sc)))["verdict"] == "stable", s["verdict_detail"]
     n = r["plant"]["counters"]["samples"]
-    assert n == 28
+    assert n == 19
     tau, excess = r["achieved_tau_s"], r["excess_delay_s"]
     # every command of every sample reached the plant and took effect (3 generators)
     assert tau["count"] == excess["count"] >= 3 * (n - 2), (tau, n)
@@ -135,7 +139,7 @@ def test_external_mgc_that_stops_answering_ends_the_run_naming_it(ros_env, ros_p
 
     sc = _scenario(tmp_path)
     out = tmp_path / "stop"
-    stop_after, round_timeout_s = 12, 3.0
+    stop_after, round_timeout_s = 8, 2.0
     t0 = time.monotonic()
     rc, log, ex_log, wall = run_with_external(ros_env, ros_procs, sc, out, "--round-timeout-s", str(round_timeout_s),
                                               example_params=[f"stop_after_steps:={stop_after}"])
@@ -143,10 +147,9 @@ def test_external_mgc_that_stops_answering_ends_the_run_naming_it(ros_env, ros_p
     msg = json.loads((out / "run.json").read_text())["message"]
     assert f"external participant(s) mgc stopped answering at step {stop_after}" in msg, msg
     assert "no DONE from ['mgc'" in msg
-    # within the timeout: the launcher's whole wall time is start-up + 12 rounds + the round timeout + the
-    # plant's wait for END acknowledgements (5 s) + stopping; the stall itself is bounded by the plant
+    # the plant gave up after the round timeout (measured below from the recording's receive times)
     plant = json.loads((out / "nodes" / "plant.json").read_text())
-    assert plant["status"].startswith(f"aborted: step {stop_after} stalled for 3 s")
+    assert plant["status"].startswith(f"aborted: step {stop_after} stalled for 2 s")
     # the recording is complete up to there: the file is closed (indexed, readable without repair) and holds
     # every step announced, every DONE the MGC gave and its commands, and the trajectory the plant saved
     info = mcap_reader.bag_info(out / "run.mcap")
@@ -173,3 +176,29 @@ def test_external_mgc_that_stops_answering_ends_the_run_naming_it(ros_env, ros_p
     assert round_timeout_s <= gap_s + 0.05 and gap_s < round_timeout_s + 2.0, gap_s
     print(f"external MGC silent after {stop_after} steps: END {gap_s:.2f} s after the last answer (round timeout "
           f"{round_timeout_s:g} s), launcher {time.monotonic() - t0:.1f} s: {msg}")
+
+
+def test_realtime_external_mgc_that_stops_answering_ends_the_run(ros_env, ros_procs, tmp_path):
+    """Realtime: nothing waits for a DONE, so the plant watches the external participants' answers and
+    ends the run once one has not answered a step announced a round timeout ago."""
+    sc = _scenario(tmp_path, name="restoration_ext_rt_stop")
+    out = tmp_path / "rt_stop"
+    stop_after, round_timeout_s = 5, 2.0
+    rc, log, ex_log, wall = run_with_external(ros_env, ros_procs, sc, out, "--clock", "realtime", "--rate", "1",
+                                              "--round-timeout-s", str(round_timeout_s),
+                                              example_params=[f"stop_after_steps:={stop_after}"])
+    assert rc == 1, f"exit status {rc}\n{log}"
+    msg = json.loads((out / "run.json").read_text())["message"]
+    assert f"external participant(s) mgc stopped answering at step {stop_after}" in msg, msg
+    plant = json.loads((out / "nodes" / "plant.json").read_text())
+    assert plant["status"].startswith(f"aborted: step {stop_after} stalled for 2 s: no DONE from ['mgc']")
+    # it ended one round timeout (plus the 0.2 s watch period and a step) after the unanswered sample was
+    # published, which the realtime plant does up to its lead (2.5 integration steps) before the instant
+    t_unanswered = 0.43 * stop_after
+    lead_s = 2.5 * json.loads((out / "run_config.json").read_text())["scenario"]["dt_s"]
+    assert t_unanswered - lead_s + round_timeout_s <= plant["simulated_s"] <= t_unanswered + round_timeout_s + 0.8
+    from microgrid_graph import mcap_reader
+
+    assert mcap_reader.bag_info(out / "run.mcap")["message_count"] > 0  # closed and readable
+    print(f"realtime, external MGC silent after {stop_after} steps: the run ended at t = {plant['simulated_s']:.2f} s "
+          f"(unanswered sample at {t_unanswered:.2f} s, round timeout {round_timeout_s:g} s): {msg}")

@@ -342,9 +342,11 @@ def _check(name, cfg, out, steps, deadline_s, join_timeout_s, domain_id, isolati
         bench.publish(PLANT, TOPIC_STEP, S(step_index=steps, time_s=steps * H_S, next_time_s=math.nan,
                                            participant=PLANT, done=False, kind=END, clock_mode="lockstep", rate=1.0,
                                            wall_epoch_s=math.nan, status="completed"))
-        acked = bench.spin_until(lambda: got(TOPIC_DONE, lambda m: m.kind == END),
+        acked = bench.spin_until(lambda: got(TOPIC_DONE, lambda m: m.kind == END, valid=False),
                                  float(contract["timeouts"]["end_ack_s"]))
-        if not acked:
+        if acked and not got(TOPIC_DONE, lambda m: m.kind == END):
+            rules["end_ack"].fail("its END acknowledgement was rejected (see signed)")
+        elif not acked:
             rules["end_ack"].fail(f"no END acknowledgement within {contract['timeouts']['end_ack_s']:g} s")
         elif not all(m.status == "exit" for _, m in got(TOPIC_DONE, lambda m: m.kind == END)):
             rules["end_ack"].fail("END acknowledged with a status other than 'exit'")

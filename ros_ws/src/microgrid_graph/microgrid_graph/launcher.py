@@ -280,7 +280,7 @@ class GraphRun:
             timeouts.setdefault("startup_s", self.join_timeout_s)  # the plant waits this long for every READY
         return self.base.model_copy(update={
             "clock": ClockSpec(mode=self.clock, rate=self.rate, max_rate=self.max_rate), "output_dir": str(self.out),
-            "timeouts": Timeouts(**timeouts), "recorder": self.record, "auth": auth})
+            "timeouts": Timeouts(**timeouts), "recorder": self.record, "auth": auth, "external": self.external})
 
     def _write_inputs(self) -> RunConfig:
         cfg = self.config()

@@ -123,6 +123,9 @@ class RunConfig(_Strict):
     scenario: ScenarioSpec
     generators: list[str] = Field(min_length=1)
     participants: list[str] = Field(min_length=1)
+    # participants started outside the launcher (mgncs run --external): in realtime the plant ends the run
+    # when one of them has not answered a step for timeouts.round_s (the launcher cannot watch their process)
+    external: list[str] = []
     clock: ClockSpec = ClockSpec()
     output_dir: str | None = None
     timeouts: Timeouts = Timeouts()

@@ -131,6 +131,8 @@ class PlantNode(GraphNode):
         self.lc_lists: dict[int, list[tuple[int, str]]] = {}  # step -> setpoints the LCs published in it
         self.setpoints_in: dict[tuple[int, str], object] = {}
         self.end_acks: set[str] = set()
+        self.last_done: dict[str, int] = {}  # participant -> highest step it answered
+        self._next_watch = 0.0
         q = protocol_qos()
         ch = self.channels
         self.pub_sample = ch.publisher(PlantSample, TOPIC_SAMPLE, q)
@@ -188,6 +190,7 @@ class PlantNode(GraphNode):
         elif msg.kind == S.DONE:
             k = int(msg.step_index)
             self.done_by.setdefault(k, set()).add(msg.participant)
+            self.last_done[msg.participant] = max(k, self.last_done.get(msg.participant, -1))
             if msg.participant in self.lc_names and msg.command_samples:
                 self.lc_lists.setdefault(k, []).extend(
                     zip((int(x) for x in msg.command_samples), msg.command_targets, strict=True))
@@ -264,6 +267,7 @@ class PlantNode(GraphNode):
         # applied where the plant is, at most `lead` ahead of the clock (recorded on /plant/applied).
         lead = realtime_plant_lead_s(self.dt)
         while heap:
+            self._watch_external()
             t_e, _, _, kind, _ = heap[0]
             if t_e > self.duration:
                 break
@@ -292,6 +296,23 @@ class PlantNode(GraphNode):
             if kind == "end":
                 break
             getattr(self, f"_on_{kind}")(t, payload)
+
+    def _watch_external(self) -> None:
+        """Realtime: nothing waits for an answer, so an external participant that has not answered a step
+        announced more than round_s wall seconds ago ends the run (RoundStalled naming it and the step)."""
+        now = time.time()
+        if not self.cfg.external or now < self._next_watch:
+            return
+        self._next_watch = now + 0.2
+        stall = self.cfg.timeout("round_s")
+        due = [k for k, _, _, wall in self.samples if wall < now - stall]
+        if not due:
+            return
+        for name in self.cfg.external:
+            answered = self.last_done.get(name, -1)
+            if answered < due[-1]:
+                raise RoundStalled(f"step {answered + 1} stalled for {stall:g} s: no DONE from {[name]} "
+                                   f"(realtime: the run went on to step {self.samples[-1][0]})")
 
     def _hold_pace(self, t_sim: float) -> None:
         """Lockstep with a cap on the pace: the event at t_sim waits until t_sim / max_rate wall seconds
@@ -393,7 +414,7 @@ class PlantNode(GraphNode):
                 done = self.done_by.get(k, set())
                 missing = [p for p in need if p not in done]
                 pend = [f"{g}@{kk}" for kk, g in self.lc_lists.get(k, ()) if (kk, g) not in self.setpoints_in]
-                raise RoundStalled(f"step {k} stalled for {stall:.0f} s: no DONE from {missing or 'nobody'}, "
+                raise RoundStalled(f"step {k} stalled for {stall:g} s: no DONE from {missing or 'nobody'}, "
                                    f"setpoints not received: {pend or 'none'}")
             self.spin_once(0.5)
         del self.done_by[k]
