@@ -2,6 +2,10 @@
 
 YAML, validated on load; errors name the field path and the value. Used by the offline hybrid
 simulator (``mgncs simulate``) and by the ROS launcher (``mgncs run``).
+
+``mgc: {deadline_s: S, pi: {kp_f: .., ki_f: .., kp_v: .., ki_v: ..}}``: the MGC's deadline for incomplete
+sample sets and its PI gains (all four, >= 0; default: the case's), used alike by the offline simulator
+and the graph's MGC, e.g. to reproduce an external MGC's tuning (docs/participant_contract.md §9).
 """
 
 from __future__ import annotations
