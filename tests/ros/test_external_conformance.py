@@ -16,8 +16,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "external_mgc" / "external_mgc.py"
 
 
-def check(ros_env, ros_procs, out: Path, *example_params: str) -> tuple[int | None, str, dict]:
-    """Run the check and the example against it; (exit status, output, conformance.json)."""
+def check(ros_env, ros_procs, out: Path, *example_params: str, ours: bool = False) -> tuple[int | None, str, dict]:
+    """Run the check and the example (or the bench's own MGC) against it; (exit status, output, report)."""
     argv = [ros_env.python, "-m", "analysis.cli", "check-participant", "mgc", "--out", str(out),
             "--domain-id", str(ros_env.domain_id), "--join-timeout-s", "60"]
     t0 = time.monotonic()
@@ -26,8 +26,15 @@ def check(ros_env, ros_procs, out: Path, *example_params: str) -> tuple[int | No
         assert chk.poll() is None, f"check ended before writing contract.json\n{ros_procs.output('check')}"
         assert time.monotonic() - t0 < 60
         time.sleep(0.1)
-    params = [f"contract:={out / 'contract.json'}", *example_params]
-    ros_procs.start("example", [ros_env.python, str(EXAMPLE), "--ros-args", *[a for p in params for a in ("-p", p)]])
+    if ours:  # the reference: the bench's MGC node, reading the run_config.json the check writes beside
+        while not (out / "run_config.json").exists():
+            time.sleep(0.05)
+        argv = [ros_env.python, "-m", "microgrid_graph.nodes.mgc", "--ros-args", "-r", "__node:=mgc",
+                "-p", f"config:={out / 'run_config.json'}", "-p", f"output_dir:={out}"]
+    else:
+        params = [f"contract:={out / 'contract.json'}", *example_params]
+        argv = [ros_env.python, str(EXAMPLE), "--ros-args", *[a for p in params for a in ("-p", p)]]
+    ros_procs.start("example", argv)
     try:
         rc = chk.wait(timeout=90)
     except subprocess.TimeoutExpired:
@@ -36,13 +43,16 @@ def check(ros_env, ros_procs, out: Path, *example_params: str) -> tuple[int | No
     ros_procs.stop("check")
     ros_procs.stop("example")
     report = json.loads((out / "conformance.json").read_text()) if (out / "conformance.json").exists() else {}
-    print(f"check-participant {' '.join(example_params) or '(example as is)'}: exit {rc}, broken "
+    who = "the bench's own MGC" if ours else " ".join(example_params) or "(example as is)"
+    print(f"check-participant, {who}: exit {rc}, broken "
           f"{report.get('broken')}, {time.monotonic() - t0:.1f} s")
     return rc, text, report
 
 
-def test_the_example_keeps_every_rule(ros_env, ros_procs, tmp_path):
-    rc, text, report = check(ros_env, ros_procs, tmp_path / "ok")
+@pytest.mark.parametrize("ours", [False, True], ids=["example", "bench_mgc"])
+def test_the_example_and_the_bench_mgc_keep_every_rule(ros_env, ros_procs, tmp_path, ours):
+    """The bench's own MGC is the reference implementation of the rules: it must pass as the example does."""
+    rc, text, report = check(ros_env, ros_procs, tmp_path / "ok", ours=ours)
     assert rc == 0, text
     assert report["passed"] and report["broken"] == [] and report["contract"] == "1.0"
     assert all(r["kept"] for r in report["rules"].values()) and len(report["rules"]) >= 10

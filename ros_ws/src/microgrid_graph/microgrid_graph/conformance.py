@@ -247,7 +247,10 @@ def _script_config(cfg, steps: int):
     phase = ph.model_copy(update={"start_s": 0.0, "h_s": H_S})
     scenario = sc.model_copy(update={"name": "conformance", "duration_s": steps * H_S, "phases": [phase],
                                      "events": [], "perturbations": [], "mgc_deadline_s": None})
-    return cfg.model_copy(update={"scenario": scenario, "recorder": False,
+    # match_s: the bench has one reader per topic where a run has more (/mgc/round: one per LC), so a node
+    # that waits for the run's reader counts would wait the whole match timeout
+    timeouts = cfg.timeouts.model_copy(update={"match_s": 2.0})
+    return cfg.model_copy(update={"scenario": scenario, "recorder": False, "timeouts": timeouts,
                                   "auth": AuthSpec(enabled=True, key_file="run.key")})
 
 
@@ -262,6 +265,7 @@ def _check(name, cfg, out, steps, deadline_s, join_timeout_s, domain_id, isolati
     for t in contract["topics"].values():
         t["readers"] = min(t["readers"], 1)
     write_contract(out / CONTRACT_FILE, contract)
+    cfg.dump(out / "run_config.json")  # the bench's own MGC can be checked too (-p config:=DIR/run_config.json)
     ctrl = contract["controller"]
     gens, sources = contract["generators"], contract["sources"]
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
