@@ -16,6 +16,7 @@ Run directory::
 
     run_config.json   resolved scenario, clock and parameters (what every node reads)
     scenario.json     the scenario as given (raw)
+    contract.json     the participant contract's values (what an external participant reads, --external)
     run.json          domain id, command lines, pids, exit statuses, outcome
     run.mcap          the recording (recorder node), if the recorder is available
     plant_trajectory.npz, nodes/<node>.json   what the nodes saved
@@ -358,7 +359,8 @@ class GraphRun:
         if not self.external:
             return []
         contract = self.out / CONTRACT_FILE
-        env = [f"ROS_DOMAIN_ID={self.domain_id}", "RMW_IMPLEMENTATION=rmw_fastrtps_cpp"]
+        domain = "N" if self.domain_id is None else self.domain_id  # --prepare-only without --domain-id
+        env = [f"ROS_DOMAIN_ID={domain}", "RMW_IMPLEMENTATION=rmw_fastrtps_cpp"]
         if self.isolation:
             env.append("ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
         key = ("authentication off" if not self.auth else

@@ -158,6 +158,8 @@ def cmd_run(args) -> int:
                        external=parse_external(args.external), join_timeout_s=join, timeouts=timeouts, **sched)
         if args.prepare_only:
             _print_plan(run.prepare(), args)
+            for line in run.external_instructions():
+                print(line.strip())
             return 0
         if args.summarise:
             if not (Path(args.out) / "plant_trajectory.npz").exists():
