@@ -73,6 +73,7 @@ class ScenarioSpec(_Strict):
     events: list[EventAt] = []
     perturbations: list[PerturbationAt] = []
     mgc_deadline_s: PositiveFloat | None = None
+    mgc_pi: dict[Literal["kp_f", "ki_f", "kp_v", "ki_v"], NonNegFloat] | None = None  # the MGC's PI gains
     lc_timeout_s: PositiveFloat | None = None
     envelope: Envelope = Envelope()
     plant_model: Literal["balanced", "three_phase"] = "balanced"  # controllers.closed_loop.PLANT_MODELS
@@ -123,6 +124,9 @@ class RunConfig(_Strict):
     scenario: ScenarioSpec
     generators: list[str] = Field(min_length=1)
     participants: list[str] = Field(min_length=1)
+    # participants started outside the launcher (mgncs run --external): in realtime the plant ends the run
+    # when one of them has not answered a step for timeouts.round_s (the launcher cannot watch their process)
+    external: list[str] = []
     clock: ClockSpec = ClockSpec()
     output_dir: str | None = None
     timeouts: Timeouts = Timeouts()

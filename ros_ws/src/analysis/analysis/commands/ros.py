@@ -42,6 +42,14 @@ def register(sub) -> None:
                    help="run the nodes on separate network hosts: per-node (every node its own Linux network "
                    "namespace on a private bridge; needs root) or a hosts file (node -> host, host -> address; "
                    "docs/ros_graph.md). DDS then runs over UDP with unicast discovery")
+    p.add_argument("--external", action="append", default=None, metavar="NODE[,NODE...]",
+                   help="do not start NODE (mgc, lc_G1, ..., pcc_reporter, cyber_link): an external implementation "
+                   "takes its place and joins the run (docs/participant_contract.md); repeatable or comma list")
+    p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
+                   help="with --external: wall seconds to wait for every participant to join (default 120)")
+    p.add_argument("--round-timeout-s", type=float, default=None, metavar="S",
+                   help="lockstep: wall seconds a round may take before the run ends naming the participants "
+                   "that did not answer (default 60)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="realtime: SCHED_FIFO priority for the reporters, the cyber link and the MGC, if the "
                    "system permits it (default 10; 0: normal scheduling)")
@@ -59,6 +67,22 @@ def register(sub) -> None:
     g.add_argument("--summarise", action="store_true", help="start nothing: write summary.json and plots for "
                    "--out, a run directory whose nodes ran elsewhere")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("check-participant", help="check an external participant against the participant contract: "
+                       "a short scripted lockstep exchange, the bench playing every other role; a report of each "
+                       "rule kept or broken (DIR/conformance.json, .md); exit 1 if a rule is broken")
+    p.add_argument("name", help="the role under test (mgc)")
+    p.add_argument("--out", required=True, help="directory for contract.json, run.key and the report (new or empty)")
+    p.add_argument("--scenario", default="restoration", help="scenario whose case and generators the script uses "
+                   "(its cyber settings are the script's; default %(default)s)")
+    p.add_argument("--steps", type=int, default=12, help="lockstep steps of the script (default %(default)s)")
+    p.add_argument("--deadline-s", type=float, default=2.0,
+                   help="wall seconds a DONE may take after its STEP (default %(default)s)")
+    p.add_argument("--join-timeout-s", type=float, default=120.0,
+                   help="wall seconds to wait for the node's READY (default %(default)s)")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a free one, locked)")
+    p.add_argument("--no-isolation", action="store_true", help="do not restrict discovery to localhost")
+    p.set_defaults(func=cmd_check_participant)
 
     p = sub.add_parser("keygen", help="create an authentication key file (64 hex digits, mode 0600) for --key-file: "
                        "the same key on every host of a deployment")
@@ -113,7 +137,7 @@ def register(sub) -> None:
 def cmd_run(args) -> int:
     from functools import partial
 
-    from microgrid_graph.launcher import GraphRun, LaunchError, parse_respawn
+    from microgrid_graph.launcher import DEFAULT_JOIN_TIMEOUT_S, GraphRun, LaunchError, parse_external, parse_respawn
 
     from ..cli import UserError
     from ..graph_results import resolve_run_config, summarise_run
@@ -123,13 +147,19 @@ def cmd_run(args) -> int:
     try:
         sched = {} if args.rt_priority is None else {"rt_priority": args.rt_priority}
         respawn = parse_respawn(args.respawn)
+        timeouts = {} if args.round_timeout_s is None else {"round_s": args.round_timeout_s}
+        if args.round_timeout_s is not None and not args.round_timeout_s > 0:
+            raise UserError(f"--round-timeout-s must be > 0 (got {args.round_timeout_s})")
+        join = DEFAULT_JOIN_TIMEOUT_S if args.join_timeout_s is None else args.join_timeout_s
         run = GraphRun(resolve_run_config(sc), sc.raw, Path(args.out), clock=args.clock, rate=args.rate,
                        domain_id=args.domain_id, isolation=not args.no_isolation, record=not args.no_record,
                        auth=not args.no_auth, key_file=args.key_file, overwrite=not args.no_overwrite,
                        summarise=partial(summarise_run, plots=not args.no_plot), respawn=respawn, hosts=args.hosts,
-                       **sched)
+                       external=parse_external(args.external), join_timeout_s=join, timeouts=timeouts, **sched)
         if args.prepare_only:
             _print_plan(run.prepare(), args)
+            for line in run.external_instructions():
+                print(line.strip())
             return 0
         if args.summarise:
             if not (Path(args.out) / "plant_trajectory.npz").exists():
@@ -139,6 +169,23 @@ def cmd_run(args) -> int:
     except LaunchError as exc:
         raise UserError(str(exc)) from None
     return outcome.exit_code
+
+
+def cmd_check_participant(args) -> int:
+    from microgrid_graph.conformance import CheckError, check_participant
+
+    from ..cli import UserError
+    from ..graph_results import resolve_run_config
+    from ..scenario import load_scenario
+
+    cfg = resolve_run_config(load_scenario(args.scenario))
+    try:
+        res = check_participant(args.name, cfg, Path(args.out), steps=args.steps, deadline_s=args.deadline_s,
+                                join_timeout_s=args.join_timeout_s, domain_id=args.domain_id,
+                                isolation=not args.no_isolation)
+    except CheckError as exc:
+        raise UserError(str(exc)) from None
+    return 0 if res.passed else 1
 
 
 def cmd_keygen(args) -> int:
