@@ -179,6 +179,11 @@ def summarise_run(run_dir: Path, outcome, log=print, plots: bool = True) -> dict
                            "recording": str(run_dir / "run.mcap") if (run_dir / "run.mcap").exists() else None})
     if getattr(outcome, "gaps", None):
         metrics["ros"]["gaps"] = outcome.gaps  # respawned nodes: when each was down
+    from .impairments import format_window, run_impairments
+
+    impaired = run_impairments(run_dir)  # `mgncs impair`: each window's achieved delay, loss, verdict
+    if impaired:
+        metrics["ros"]["impairments"] = impaired
     write_json(run_dir / "summary.json", metrics)
     gens = [n[2:] for n in res.output_names if n.startswith("p_")]
     write_timeseries(run_dir / "timeseries.csv", res.t_s, res.outputs, res.inputs, res.output_names,
@@ -207,6 +212,9 @@ def summarise_run(run_dir: Path, outcome, log=print, plots: bool = True) -> dict
         down, up = (g.get(f"{key}_sim_s") for key in ("down", "restarted"))
         log(f"  gap: {g['node']} {g['exit']} at t = {_fmt_s(down)}, restarted at t = {_fmt_s(up)}"
             + (f" ({g['down_wall_s']:.1f} s wall)" if g.get("down_wall_s") is not None else f" ({g.get('note', '')})"))
+    for w in r.get("impairments", []):
+        for line in format_window(w):
+            log(f"  {line}")
     lo = r["losses"]
     log(f"  losses: up {lo['up']}, down {lo['down']} {lo['by_reason']}")
     log(f"  wrote {run_dir / 'summary.json'}" + (", run.mcap" if r["recording"] else " (no recording)"))

@@ -123,6 +123,18 @@ def load_hosts_file(path: str | Path, node_names: list[str]) -> HostPlan:
     return HostPlan(hosts, nodes, str(net), str(p))
 
 
+def observer_address(plan: HostPlan) -> str:
+    """The bridge's own address on this machine (the subnet's highest host address no host uses): tools
+    such as ``mgncs impair``'s keepers join the graph from there, on no host's link."""
+    used = set(plan.hosts.values())
+    return str(next(a for a in reversed(list(ipaddress.ip_network(plan.subnet).hosts())) if str(a) not in used))
+
+
+def bridge_port(hosts: dict[str, str], host: str) -> str:
+    """The name of a host's veth in the bridge's namespace (the bridge side of its link)."""
+    return f"v{sorted(hosts).index(host)}"
+
+
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
 
@@ -189,10 +201,11 @@ class NetnsHosts:
             self._add(br)
             _ip("-n", br, "link", "add", "br0", "type", "bridge")
             _ip("-n", br, "link", "set", "br0", "up")
-            for i, (host, addr) in enumerate(sorted(self.plan.hosts.items())):
+            _ip("-n", br, "addr", "add", f"{observer_address(self.plan)}/{prefix}", "dev", "br0")
+            for host, addr in sorted(self.plan.hosts.items()):
                 ns = self.ns(host)
                 self._add(ns)
-                veth = f"v{i}"
+                veth = bridge_port(self.plan.hosts, host)
                 _ip("link", "add", veth, "netns", br, "type", "veth", "peer", "name", "eth0", "netns", ns)
                 _ip("-n", br, "link", "set", veth, "master", "br0")
                 _ip("-n", br, "link", "set", veth, "up")

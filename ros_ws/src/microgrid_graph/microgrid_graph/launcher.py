@@ -478,6 +478,9 @@ class GraphRun:
         finally:
             self._stop(list(self.nodes))
             if self.netns is not None:
+                from .impair import stop_keepers
+
+                stop_keepers(self.out, self.log)  # `mgncs impair`: revert and log before the hosts go
                 self.netns.down()
             clean_dds_shared_memory()
         for n in self.nodes.values():

@@ -109,6 +109,8 @@ def register(sub) -> None:
     _domain_args(s)
     s.set_defaults(func=cmd_param_set)
 
+    register_impair(sub)
+
 
 def cmd_run(args) -> int:
     from functools import partial
@@ -279,4 +281,53 @@ def cmd_param_set(args) -> int:
         print(f"mgncs param set: refused by /{args.node.lstrip('/')}: {reason}", file=sys.stderr)
         return 2
     print(f"set {args.node}: {args.name} = {value}")
+    return 0
+
+
+# --- mgncs impair: network-layer impairments of a run across hosts (microgrid_graph.impair) -------------------
+def register_impair(sub) -> None:
+    p = sub.add_parser("impair", help="shape the real network interface of one host of a running `mgncs run "
+                       "--hosts` run: rate limit, random loss, a flood, a partition (reverted at the end)")
+    p.add_argument("--run", metavar="DIR", required=True, help="the run directory of the running run")
+    p.add_argument("--host", required=True, help="the host (a name of the hosts file; per-node: h1, h2, ... as in "
+                   "DIR/run.json)")
+    p.add_argument("--rate", default=None, metavar="RATE", help="tbf rate limit of the host's link, both directions "
+                   "(e.g. 256kbit, 2mbit)")
+    p.add_argument("--queue", type=float, default=None, metavar="S", help="with --rate: the queue in seconds at that "
+                   "rate before tail drops (default 2)")
+    p.add_argument("--loss", type=float, default=None, metavar="P",
+                   help="drop each packet on the host's link with probability P (nftables numgen), both directions")
+    p.add_argument("--flood", type=float, default=None, metavar="MBIT",
+                   help="UDP flood of MBIT Mbit/s each way between the host and another host of the run (congests a "
+                   "rate-limited link: queueing delay, as under a DoS)")
+    p.add_argument("--partition", action="store_true", help="drop every packet on the host's link")
+    p.add_argument("--for", dest="for_s", type=float, default=None, metavar="SECONDS",
+                   help="revert after SECONDS wall seconds (default: at the end of the run)")
+    p.add_argument("--at", dest="at_s", type=float, default=None, metavar="SIM_S",
+                   help="start when the run's simulation time reaches SIM_S (default: now)")
+    p.set_defaults(func=cmd_impair)
+
+
+def cmd_impair(args) -> int:
+    from microgrid_graph.impair import DEFAULT_QUEUE_S, build_spec, start
+
+    if args.queue is not None and args.rate is None:
+        from ..cli import UserError
+
+        raise UserError(f"--queue {args.queue:g}: only with --rate")
+    spec = build_spec(args.run, args.host, rate=args.rate, loss=args.loss, flood_mbit=args.flood,
+                      partition=args.partition, for_s=args.for_s, at_s=args.at_s,
+                      queue_s=DEFAULT_QUEUE_S if args.queue is None else args.queue)
+    spec, first = start(spec)
+    nodes = sorted(n for n, h in json.loads((Path(args.run) / "run.json").read_text())["hosts"]["nodes"].items()
+                   if h == spec.host)
+    where = []
+    if spec.rate_bps is not None:
+        where.append(f"tbf on eth0 in {spec.ns} (out) and {spec.bridge_port} in {spec.bridge_ns} (in)")
+    if spec.loss is not None or spec.partition:
+        where.append(f"nftables on eth0 in {spec.ns} (in and out)")
+    until = f"for {spec.for_s:g} s" if spec.for_s is not None else "until the run ends"
+    print(f"impairment #{spec.id} on host {spec.host} ({spec.address}; {', '.join(nodes)}): {spec.what()}; "
+          f"{'; '.join(where) or 'floods only'}; {first.split(' ', 1)[1] if ' ' in first else first}, {until}; "
+          f"logged in {Path(args.run) / 'impairments.jsonl'} and on /run/events")
     return 0
