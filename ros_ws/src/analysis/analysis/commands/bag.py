@@ -305,7 +305,7 @@ def collect(path, allow_truncated: bool = False) -> dict:
     """Payload times from a run recording, merged per logical message."""
     texts = mcap_reader.schema_texts(path, allow_truncated=allow_truncated)
     wanted = [t for t in texts if _kind(t) in ("Measurement", "Command", "Setpoint", "LinkStatus", "LossNotice",
-                                               "PlantState", "PlantSample")]
+                                               "PlantState", "PlantSample", "RunEvent")]
     meas: dict[tuple[str, int], _Merged] = defaultdict(_Merged)
     cmds: dict[tuple[str, int], _Merged] = defaultdict(_Merged)
     setp: dict[tuple[str, int], list[tuple[float, bool, str]]] = defaultdict(list)
@@ -314,6 +314,7 @@ def collect(path, allow_truncated: bool = False) -> dict:
     notices: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     link: dict[str, dict] = {}
     plant: list[tuple[str, object]] = []
+    impair_events: list[tuple[float, str, str, str]] = []  # `mgncs impair` start/stop (analysis.impairments)
     topics: dict[str, dict] = defaultdict(lambda: {"type": "", "count": 0})
     for m in mcap_reader.iter_decoded(path, types=wanted, allow_truncated=allow_truncated, log_time_order=False):
         k = _kind(m.type)
@@ -339,6 +340,9 @@ def collect(path, allow_truncated: bool = False) -> dict:
             configured.append(_f(getattr(msg, "configured_delay_s", math.nan)))
         elif k == "LossNotice":
             notices[f"{msg.leg}"][str(msg.reason)] += 1
+        elif k == "RunEvent":
+            if str(msg.kind) == "impairment":
+                impair_events.append((_f(msg.time_s), str(msg.source), str(msg.name), str(msg.detail)))
         elif k == "LinkStatus":
             leg = str(msg.leg)
             if leg not in link or _f(msg.time_s) >= link[leg]["time_s"]:
@@ -347,7 +351,7 @@ def collect(path, allow_truncated: bool = False) -> dict:
         else:
             plant.append((m.type, msg))
     return {"meas": meas, "cmds": cmds, "setp": setp, "link": link, "plant": plant, "topics": dict(topics),
-            "configured": configured, "scheduled_lag": scheduled_lag,
+            "configured": configured, "scheduled_lag": scheduled_lag, "impair_events": impair_events,
             "loss_notices": {leg: dict(v) for leg, v in notices.items()}}
 
 
@@ -464,6 +468,30 @@ def analyse(data: dict) -> tuple[dict, list[dict]]:
               "measurements": loss_meas, "commands": loss_cmd,
               "setpoints_in_fallback": fallback, "inconsistent_copies": conflicts}
     return {"stats": stats, "losses": losses}, rows
+
+
+def _impaired_windows(data: dict, rows: list[dict]) -> list[dict]:
+    """`mgncs impair` windows (from /run/events) with the achieved sample-to-application delay and the
+    commands lost in each, from the recorded payload times (analysis.impairments)."""
+    from ..impairments import analyse_windows, windows_from_events
+
+    if not data.get("impair_events"):
+        return []
+    cmd = [r for r in rows if r["kind"] == "command"]
+    sampled = np.array([r["sampled"] for r in cmd], float)
+    applied = np.array([r["applied"] for r in cmd], float)
+    ok = np.isfinite(applied)
+    samples = np.array(sorted({r["sampled"] for r in rows if r["kind"] == "measurement"
+                               and math.isfinite(r["sampled"])}), float)
+    n_targets = len({r["endpoint"] for r in cmd}) or 1
+    ts = _plant_series(data["plant"])
+    end = float(samples[-1]) if samples.size else 0.0
+    wins = windows_from_events(data["impair_events"], end)
+    if ts is None:
+        return [{**w, "note": "no plant state recorded"} for w in wins]
+    t, y, names = ts
+    return analyse_windows(wins, t, y[:, names.index("f_pcc")], y[:, names.index("v_pcc")], samples, n_targets,
+                           sampled[ok], applied[ok] - sampled[ok])
 
 
 def _plant_series(plant: list) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
@@ -664,6 +692,9 @@ def cmd_report(args) -> int:
                 _region_plot(out / "region_operating_point.png", result, point)
                 point["region"]["operating_point_png"] = str(out / "region_operating_point.png")
     report["operating_point"] = point
+    impaired = _impaired_windows(data, rows)
+    if impaired:
+        report["impairments"] = impaired
 
     with open(out / "delays.csv", "w", newline="") as fh:
         cols = ["kind", "k", "endpoint", "sampled", "sent", "delivered", "applied", "network_delay_s",
@@ -714,6 +745,12 @@ def cmd_report(args) -> int:
               f"std = {ms(d, 'std')}")
     for leg, st in sorted(data["link"].items()):
         print(f"  link {leg}: delivered {st['delivered']}, lost {st['lost']}, in flight {st['in_flight']}")
+    if impaired:
+        from ..impairments import format_window
+
+        for w in impaired:
+            for line in format_window(w):
+                print(f"  {line}")
     if point:
         print(f"  operating point h = {h:.6f} s, tau p50 = {t50:.6f} s: rho = {point['rho_p50']:.6f} -> "
               f"{'inside' if point['inside_p50'] else 'OUTSIDE'} the stability region (tau p99 = {t99:.6f} s: "
