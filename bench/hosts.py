@@ -11,7 +11,10 @@ unicast discovery) against the same graph on one host, measured in the same run.
 
 Needs root (network namespaces). Say which machine gave the numbers: they are absolute times.
 
-    python bench/hosts.py [--repeat 1]
+    python bench/hosts.py [--repeat 3]
+
+With --repeat N the cases alternate (one host, hosts, one host, ...) so that a change of load hits
+both; the lockstep figures are the best of N, the realtime ones each run and their median.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from microgrid_graph.wakeup_probe import WakeupProbe
@@ -81,10 +85,12 @@ def main() -> int:
                   f"(best of {len(rows)})")
         ratio = min(lock[True])[0] / min(lock[False])[0]
         print(f"[bench] lockstep: 8 hosts / one host = {ratio:.2f} (round time)")
+        rt = {False: [], True: []}
         for i in range(args.repeat):
             for hosts in (False, True):
                 r, floor = run(tmp, REALTIME, hosts, True, f"rt{i}{'h' if hosts else '1'}")
                 ex = r["excess_delay_s"]
+                rt[hosts].append((ex["p50"], ex["p99"], floor["p99"]))
                 over = ex["p99"] - floor["p99"]
                 print(f"[bench] realtime x1 20 s, {'8 hosts' if hosts else 'one host'}: excess delay p50 "
                       f"{ex['p50'] * 1e3:.2f} ms, p99 {ex['p99'] * 1e3:.2f} ms over {ex['count']} setpoints; floor "
@@ -92,6 +98,15 @@ def main() -> int:
                       f"p99 {floor['p99'] * 1e3:.3f} ms, max {floor['max'] * 1e3:.1f} ms; "
                       f"p99 excess - floor p99 = {over * 1e3:.2f} ms"
                       + (f" (target <= 2 ms: {'met' if over <= 0.002 else 'NOT met'})" if hosts else ""))
+        # medians over the repeats: one stalled run must not decide
+        med = {h: np.median(np.array(rows), axis=0) for h, rows in rt.items()}
+        print(f"[bench] realtime x1, median of {args.repeat}: excess p50 8 hosts {med[True][0] * 1e3:.2f} ms vs "
+              f"one host "
+              f"{med[False][0] * 1e3:.2f} ms (+{(med[True][0] - med[False][0]) * 1e3:.2f} ms); p99 8 hosts "
+              f"{med[True][1] * 1e3:.2f} ms vs one host {med[False][1] * 1e3:.2f} ms "
+              f"(+{(med[True][1] - med[False][1]) * 1e3:.2f} ms); floor p99 {med[True][2] * 1e3:.3f} ms; "
+              f"8 hosts p99 - floor p99 = {(med[True][1] - med[True][2]) * 1e3:.2f} ms (target <= 2 ms: "
+              f"{'met' if med[True][1] - med[True][2] <= 0.002 else 'NOT met'})")
     print(f"[bench] load after: {os.getloadavg()[0]:.2f}")
     return 0
 
