@@ -173,3 +173,41 @@ def test_flood_through_256kbit_on_the_mgc_host(ros_env, ros_procs, tmp_path):
     # nothing left: no keeper, no flood, no namespace
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert f"mgncs-{run['launcher_pid']}-" not in left
+
+
+@ROOT
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_crashed_launcher_leaves_no_impairment(ros_env, ros_procs, tmp_path):
+    """SIGKILL the launcher during an impairment without --for: the keeper sees it gone, stops the floods,
+    reverts and logs the stop; the next launcher's stale clean-up removes the namespaces."""
+    from microgrid_graph.hosts import remove_stale
+
+    sc = tmp_path / "r30.yaml"
+    sc.write_text(yaml.safe_dump({**RESTORATION_60S, "name": "restoration_30s", "duration_s": 30}))
+    out = tmp_path / "run"
+    proc = ros_procs.start("run", [ros_env.python, "-m", "analysis.cli", "run", str(sc), "--out", str(out), "--hosts",
+                                   "per-node", "--clock", "realtime", "--no-plot", "--no-record", "--domain-id",
+                                   str(ros_env.domain_id)])
+    run = _wait_run_json(out, proc)
+    host = run["hosts"]["nodes"]["mgc"]
+    r = _cli("impair", "--run", str(out), "--host", host, "--rate", "256kbit", "--flood", "0.5")
+    assert r.returncode == 0 and "until the run ends" in r.stdout, r.stderr
+    ns = run["hosts"]["namespaces"][host]
+    qd = subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "show", "dev", "eth0"], capture_output=True,
+                        text=True).stdout
+    assert "tbf" in qd and "256Kbit" in qd, qd
+    proc.kill()
+    proc.wait(10)
+    t_end, stop = time.monotonic() + 10, None
+    while time.monotonic() < t_end and stop is None:
+        recs = [json.loads(x) for x in (out / "impairments.jsonl").read_text().splitlines()]
+        stop = next((x for x in recs if x["event"] == "stop"), None)
+        time.sleep(0.1)
+    assert stop is not None and stop["reason"] == "the launcher has gone" and stop["revert_errors"] == [], stop
+    assert "tbf" not in subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "show", "dev", "eth0"],
+                                       capture_output=True, text=True).stdout
+    for pattern in (f"microgrid_graph.impair keep {out}", f"microgrid_graph.impair flood .*--launcher {proc.pid} "):
+        assert not subprocess.run(["pgrep", "-f", pattern], capture_output=True).stdout, f"still running: {pattern}"
+    removed = remove_stale(log=lambda _: None)
+    assert ns in removed and not [x for x in removed if x.startswith(f"mgncs-{os.getpid()}-")]
