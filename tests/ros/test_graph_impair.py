@@ -207,7 +207,11 @@ def test_a_crashed_launcher_leaves_no_impairment(ros_env, ros_procs, tmp_path):
     assert stop is not None and stop["reason"] == "the launcher has gone" and stop["revert_errors"] == [], stop
     assert "tbf" not in subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "show", "dev", "eth0"],
                                        capture_output=True, text=True).stdout
-    for pattern in (f"microgrid_graph.impair keep {out}", f"microgrid_graph.impair flood .*--launcher {proc.pid} "):
+    # the keeper exits once it has logged the stop (rclpy's shutdown takes a moment); the floods before it
+    for pattern in (f"microgrid_graph.impair flood .*--launcher {proc.pid} ", f"microgrid_graph.impair keep {out}"):
+        t_end = time.monotonic() + 10
+        while subprocess.run(["pgrep", "-f", pattern], capture_output=True).stdout and time.monotonic() < t_end:
+            time.sleep(0.1)
         assert not subprocess.run(["pgrep", "-f", pattern], capture_output=True).stdout, f"still running: {pattern}"
     removed = remove_stale(log=lambda _: None)
     assert ns in removed and not [x for x in removed if x.startswith(f"mgncs-{os.getpid()}-")]

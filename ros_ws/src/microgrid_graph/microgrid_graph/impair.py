@@ -98,6 +98,7 @@ class Spec:
     partner_address: str = ""
     subnet: str = ""
     peers: str = ""
+    recorded: bool = True         # a recorder reads /run/events (the keeper waits for it before it starts)
 
     def what(self) -> str:
         parts = []
@@ -184,7 +185,7 @@ def build_spec(run_dir: str | Path, host: str, rate: str | None = None, loss: fl
                 domain_id=int(info["domain_id"]), ns=ns[host], bridge_ns=bridge_ns,
                 bridge_port=bridge_port(plan.hosts, host), address=hosts["hosts"][host], partner_host=partner,
                 partner_ns=ns.get(partner, ""), partner_address=hosts["hosts"].get(partner, ""),
-                subnet=hosts["subnet"], peers=plan.peers)
+                subnet=hosts["subnet"], peers=plan.peers, recorded="recorder" in info.get("nodes", {}))
 
 
 def _claim_id(run: Path) -> int:
@@ -330,7 +331,9 @@ class Keeper:
         self.pub = self.node.create_publisher(RunEvent, "/run/events", protocol_qos())
         self.node.create_subscription(Clock, "/clock", self._on_clock, clock_qos())
         t_end = time.monotonic() + 15.0
-        while time.monotonic() < t_end and (self.pub.get_subscription_count() < 1 or not math.isfinite(self.sim_s)):
+        readers = 1 if self.spec.recorded else 0
+        while time.monotonic() < t_end and (self.pub.get_subscription_count() < readers
+                                            or not math.isfinite(self.sim_s)):
             rclpy.spin_once(self.node, timeout_sec=0.05)
 
     def _on_clock(self, msg) -> None:
