@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "analysis.commands.dos",
     "analysis.commands.simulate",
     "analysis.commands.montecarlo",
+    "analysis.commands.campaign",
     "analysis.commands.bag",
     "analysis.commands.demo",
     "analysis.commands.paper",

@@ -225,14 +225,18 @@ def dask_client(workers: int | None = None, scheduler: str | None = None,
         yield client
         ok = True
     finally:
-        # after an error or Ctrl-C the workers may be in the middle of a run: do not wait for it
+        # after an error or Ctrl-C the workers may be in the middle of a run: do not wait for it, and let a
+        # close that times out then not hide the error that ended the work
         timeout = None if ok else 3
         try:
-            if client is not None:
-                client.close(timeout=timeout)
+            for closing in (client, cluster):
+                if closing is not None:
+                    try:
+                        closing.close(timeout=timeout)
+                    except Exception:
+                        if ok:
+                            raise
         finally:
-            if cluster is not None:
-                cluster.close(timeout=timeout)
             quiet.restore()
 
 
@@ -280,8 +284,8 @@ def engine_description(client) -> dict:
 class Progress:
     """`done/total` on stderr: rewritten in place on a terminal, a line per tenth otherwise."""
 
-    def __init__(self, total: int, stream=None, label: str = "runs"):
-        self.total, self.label = total, label
+    def __init__(self, total: int, stream=None, label: str = "runs", prefix: str = "montecarlo"):
+        self.total, self.label, self.prefix = total, label, prefix
         self.stream = sys.stderr if stream is None else stream
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.t0 = time.perf_counter()
@@ -290,7 +294,7 @@ class Progress:
     def update(self, done: int, diverged: int = 0) -> None:
         el = time.perf_counter() - self.t0
         left = el / done * (self.total - done) if done else float("nan")
-        msg = (f"montecarlo: {done}/{self.total} {self.label}" + (f", {diverged} diverged" if diverged else "")
+        msg = (f"{self.prefix}: {done}/{self.total} {self.label}" + (f", {diverged} diverged" if diverged else "")
                + f", {el:.0f} s" + (f", ~{left:.0f} s left" if done < self.total and done else ""))
         if self.tty:
             self.stream.write("\r" + msg.ljust(72) + ("\n" if done == self.total else ""))
