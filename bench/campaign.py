@@ -31,8 +31,8 @@ def main() -> int:
 
         spec = replace(spec, runner=args.runner)
     root = Path(args.out or tempfile.mkdtemp(prefix="mgncs-bench-campaign-"))
-    print(f"[bench] campaign {spec.name}: {len(spec.cells)} cells, runner {spec.runner}, {spec.duration_s:g} s per run, "
-          f"{os.cpu_count()} cores; output {root}")
+    print(f"[bench] campaign {spec.name}: {len(spec.cells)} cells, runner {spec.runner}, {spec.duration_s:g} s per "
+          f"run, {os.cpu_count()} cores; output {root}")
     walls, tables, results = {}, {}, {}
     for workers in (1, 2):
         t0 = time.perf_counter()

@@ -77,7 +77,8 @@ def test_small_campaign_agrees_and_does_not_depend_on_workers(tmp_path):
     assert len(spec.cells) == 4
     one, files1 = run_and_write(spec, tmp_path / "w1", workers=1, progress=False, plot=False, log=lambda s: None)
     two, files2 = run_and_write(spec, tmp_path / "w2", workers=2, progress=False, plot=True, log=lambda s: None)
-    assert files1["table"].read_text() == files2["table"].read_text()
+    table1 = files1["table"].read_text()
+    assert table1 == files2["table"].read_text()
     assert two["engine"]["workers"] == 2 and one["engine"]["workers"] == 1
     rows = {(r["h_s"], r["delay_s"]): r for r in two["cells"]}
     for h in (0.3, 0.45):
@@ -93,5 +94,5 @@ def test_small_campaign_agrees_and_does_not_depend_on_workers(tmp_path):
     # a second campaign into the same directory moves the first aside, intact
     other = parse_campaign(spec_with(**{"matrix.h_s": [0.45], "matrix.delay_s": [0.1]}))
     run_and_write(other, tmp_path / "w1", workers=1, progress=False, plot=False, log=lambda s: None)
-    assert (tmp_path / "w1.previous" / "campaign.csv").read_text() == files1["table"].read_text()
+    assert (tmp_path / "w1.previous" / "campaign.csv").read_text() == table1
     assert len((tmp_path / "w1" / "campaign.csv").read_text().splitlines()) == 2

@@ -31,6 +31,7 @@ import copy
 import itertools
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -50,7 +51,8 @@ MARGIN_SEARCH = 0.5  # the distance to the boundary is searched up to this relat
 RUNNERS = ("ros", "offline")
 LEGS = {"up": "uplink", "down": "downlink", "both": "both"}
 TOP_KEYS = {"name", "description", "scenarios", "duration_s", "kick_pu", "kick_at_s", "runner", "matrix",
-            "ros", "near_boundary", "cell_timeout_s"}
+            "ros", "near_boundary", "cell_timeout_s", "controller", "mgc_pi"}
+CONTROLLER_KEYS = {"external", "command", "join_timeout_s"}
 MATRIX_KEYS = {"h_s", "delay_s", "jitter_std_s", "loss", "loss_leg", "dos"}
 ROS_KEYS = {"rate", "args"}
 
@@ -112,6 +114,10 @@ class CampaignSpec:
     ros_args: tuple[str, ...] = ()
     near_boundary: float = NEAR_BOUNDARY
     cell_timeout_s: float = 600.0
+    external: tuple[str, ...] = ()  # nodes replaced by the user's implementation (`mgncs run --external`)
+    external_command: tuple[str, ...] = ()  # how to start it; "{contract}" is replaced by the run's contract.json
+    join_timeout_s: float = 60.0
+    mgc_pi: dict | None = None  # the controller's PI tuning (mgc.pi of every cell), for the runs and the analyser
     source: str = "<dict>"
     raw: dict = field(default_factory=dict, compare=False)
 
@@ -178,7 +184,8 @@ def parse_campaign(data: Any, source: str = "<dict>") -> CampaignSpec:
     duration = _num("duration_s", top.get("duration_s", 60.0), positive=True)
     kick_at = _num("kick_at_s", top.get("kick_at_s", 0.0), nonneg=True)
     if kick_at >= duration:
-        raise CampaignError("kick_at_s", f"must be before the end of a run (duration_s = {duration:g}), got {kick_at:g}")
+        raise CampaignError("kick_at_s", f"must be before the end of a run (duration_s = {duration:g}), "
+                            f"got {kick_at:g}")
     runner = top.get("runner", "ros")
     if runner not in RUNNERS:
         raise CampaignError("runner", f"expected one of {', '.join(RUNNERS)}, got {runner!r}")
@@ -189,7 +196,8 @@ def parse_campaign(data: Any, source: str = "<dict>") -> CampaignSpec:
         raise CampaignError("ros.args", f"expected a list of strings (extra `mgncs run` options), got {args!r}")
     m = _mapping("matrix", top["matrix"], MATRIX_KEYS)
     hs = [_num(f"matrix.h_s[{i}]", v, positive=True) for i, v in enumerate(_list("matrix.h_s", m.get("h_s")))]
-    taus = [_num(f"matrix.delay_s[{i}]", v, nonneg=True) for i, v in enumerate(_list("matrix.delay_s", m.get("delay_s")))]
+    taus = [_num(f"matrix.delay_s[{i}]", v, nonneg=True)
+            for i, v in enumerate(_list("matrix.delay_s", m.get("delay_s")))]
     sds = [_num(f"matrix.jitter_std_s[{i}]", v, nonneg=True)
            for i, v in enumerate(_list("matrix.jitter_std_s", m.get("jitter_std_s"), [0.0]))]
     losses = [_num(f"matrix.loss[{i}]", v, nonneg=True, at_most=1.0)
@@ -204,13 +212,44 @@ def parse_campaign(data: Any, source: str = "<dict>") -> CampaignSpec:
             raise CampaignError("matrix.dos", "periodic DoS is analysed at a constant delay without loss: "
                                 "combine it only with jitter_std_s 0 and loss 0 (use separate campaigns)")
         cells.append(Cell(k, sc, h, tau, sd, p, leg, dos))
+    external, command, join = _controller(top.get("controller", "ours"), runner)
+    mgc_pi = None
+    if top.get("mgc_pi") is not None:
+        from .scenario import PI_GAINS
+
+        pi = _mapping("mgc_pi", top["mgc_pi"], set(PI_GAINS))
+        missing = [g for g in PI_GAINS if g not in pi]
+        if missing:
+            raise CampaignError(f"mgc_pi.{missing[0]}", f"missing (give all of {', '.join(PI_GAINS)})")
+        mgc_pi = {g: _num(f"mgc_pi.{g}", pi[g], nonneg=True) for g in PI_GAINS}
     nb = _num("near_boundary", top.get("near_boundary", NEAR_BOUNDARY), positive=True, at_most=0.5)
     timeout = _num("cell_timeout_s", top.get("cell_timeout_s", 600.0), positive=True)
     return CampaignSpec(name=str(top["name"]), description=str(top.get("description", "")).strip(),
                         scenarios=tuple(scenarios), duration_s=duration,
                         kick_pu=_num("kick_pu", top.get("kick_pu", 1e-3), positive=True), kick_at_s=kick_at,
                         runner=runner, cells=tuple(cells), ros_rate=rate, ros_args=tuple(args), near_boundary=nb,
-                        cell_timeout_s=timeout, source=source, raw=copy.deepcopy(data))
+                        cell_timeout_s=timeout, external=external, external_command=command, join_timeout_s=join,
+                        mgc_pi=mgc_pi, source=source, raw=copy.deepcopy(data))
+
+
+def _controller(v: Any, runner: str) -> tuple[tuple[str, ...], tuple[str, ...], float]:
+    """controller: ours (default) or {external: [mgc, ...], command: [...], join_timeout_s: S}."""
+    if v in (None, "ours"):
+        return (), (), 60.0
+    d = _mapping("controller", v, CONTROLLER_KEYS)
+    names = d.get("external")
+    if isinstance(names, str):
+        names = [names]
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise CampaignError("controller.external", f"expected node names (e.g. [mgc]), got {names!r}")
+    cmd = d.get("command")
+    if not isinstance(cmd, list) or not cmd or not all(isinstance(a, str) for a in cmd):
+        raise CampaignError("controller.command", f"expected the command that starts the external node as a list "
+                            f"of strings, got {cmd!r}")
+    if runner != "ros":
+        raise CampaignError("controller", "an external controller needs runner: ros (the offline simulator runs ours)")
+    join = _num("controller.join_timeout_s", d.get("join_timeout_s", 60.0), positive=True)
+    return tuple(names), tuple(cmd), join
 
 
 def _resolve(scenario: str, source: str) -> str:
@@ -267,7 +306,9 @@ def cell_scenario(spec: CampaignSpec, cell: Cell) -> dict:
                 for w in dos_windows(cell.h_s, cell.dos.off_samples, cell.dos.on_samples, spec.duration_s)
                 if w.start_s < spec.duration_s]
         up["dos"], down["dos"] = wins, copy.deepcopy(wins)
-    keep = {k: raw[k] for k in ("case", "loads", "dt_s", "mgc", "lc") if k in raw}
+    keep = {k: copy.deepcopy(raw[k]) for k in ("case", "loads", "dt_s", "mgc", "lc", "plant_model") if k in raw}
+    if spec.mgc_pi is not None:
+        keep["mgc"] = {**(keep.get("mgc") or {}), "pi": dict(spec.mgc_pi)}
     return {"name": f"{spec.name}_{cell.cell_id}", "description": f"campaign {spec.name}: {cell.describe()}",
             **keep, "duration_s": spec.duration_s, "record_interval_s": raw.get("dt_s", 0.02),
             "seed": int(base.seed) + cell.index,
@@ -287,10 +328,16 @@ def _ncs(case: str, loads: tuple[str, ...] | None):
 
 def _radius_function(spec: CampaignSpec, cell: Cell):
     """(method, analyser) for a cell (module docstring): an evaluator with ``rho(h, tau)`` or that function."""
+    from dataclasses import replace
+
     from .scenario import load_scenario
 
     base = load_scenario(_resolve(cell.scenario, spec.source))
-    ev = _ncs(base.case, None if base.loads is None else tuple(base.loads)).evaluator("exact")
+    ncs = _ncs(base.case, None if base.loads is None else tuple(base.loads))
+    pi = spec.mgc_pi if spec.mgc_pi is not None else base.mgc_pi
+    if pi is not None:  # the tuning the runs use (the campaign's, else the base scenario's mgc.pi)
+        ncs = replace(ncs, params=replace(ncs.params, **pi))
+    ev = ncs.evaluator("exact")
     if cell.dos is not None:
         from .dos import dos_maps, periodic_rho
 
@@ -352,27 +399,70 @@ def _observe_offline(sc_dict: dict, cell_dir: Path) -> dict:
 
 
 def _observe_ros(spec: CampaignSpec, sc_dict: dict, cell_dir: Path) -> dict:
+    """`mgncs run` of the cell (lockstep, recorded); with an external controller, the user's command is started
+    once the run has written its contract.json, in the run's domain (docs/participant_contract.md)."""
     cell_dir.mkdir(parents=True, exist_ok=True)
     sc_path = cell_dir.parent / f"{cell_dir.name}.yaml"
     sc_path.write_text(yaml.safe_dump(sc_dict, sort_keys=False))
     cmd = [sys.executable, "-m", "analysis.cli", "run", str(sc_path), "--out", str(cell_dir), "--no-plot",
            *(["--rate", f"{spec.ros_rate:g}"] if spec.ros_rate else []), *spec.ros_args]
+    if spec.external:
+        cmd += ["--external", ",".join(spec.external), "--join-timeout-s", f"{spec.join_timeout_s:g}"]
     log = cell_dir.parent / f"{cell_dir.name}.log"
+    ext = None
+    t0 = time.monotonic()
     with open(log, "w") as fh:
+        run = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
-            rc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                timeout=spec.cell_timeout_s).returncode
+            if spec.external:
+                ext = _start_external(spec, cell_dir, run, t0)
+            run.wait(timeout=max(1.0, spec.cell_timeout_s - (time.monotonic() - t0)))
         except subprocess.TimeoutExpired:
             raise RuntimeError(f"`mgncs run` did not finish within cell_timeout_s = {spec.cell_timeout_s:g} s "
                                f"(log: {log})") from None
+        finally:
+            for p in (run, ext):
+                if p is not None and p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
     summary = cell_dir / "summary.json"
     if not summary.exists():
-        raise RuntimeError(f"`mgncs run` exited {rc} without a summary (log: {log})")
+        raise RuntimeError(f"`mgncs run` exited {run.returncode} without a summary (log: {log})")
     metrics = json.loads(summary.read_text())
     status = metrics.get("ros", {}).get("status")
     if status not in ("completed", "diverged"):
         raise RuntimeError(f"`mgncs run` ended {status!r}: {metrics.get('ros', {}).get('message')} (log: {log})")
     return metrics
+
+
+def _start_external(spec: CampaignSpec, cell_dir: Path, run: subprocess.Popen, t0: float) -> subprocess.Popen:
+    contract = cell_dir / "contract.json"
+    while not contract.exists():
+        if run.poll() is not None:
+            raise RuntimeError(f"`mgncs run` ended (exit {run.returncode}) before writing {contract}")
+        if time.monotonic() - t0 > spec.join_timeout_s:
+            raise RuntimeError(f"no {contract} after {spec.join_timeout_s:g} s")
+        time.sleep(0.1)
+    data = json.loads(contract.read_text())
+    ros = data["ros"]
+    env = {**os.environ, "ROS_DOMAIN_ID": str(ros["domain_id"]),
+           "RMW_IMPLEMENTATION": ros.get("rmw_implementation") or "rmw_fastrtps_cpp"}
+    if ros.get("automatic_discovery_range"):
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = ros["automatic_discovery_range"]
+    # "{python}": this Python; "{contract}": the run's contract.json; a relative path that exists beside the
+    # campaign file is taken from there (else from the current directory)
+    here = Path(spec.source).parent if spec.source != "<dict>" else None
+    argv = []
+    for a in spec.external_command:
+        a = sys.executable if a == "{python}" else a.replace("{contract}", str(contract))
+        if here is not None and not Path(a).is_absolute() and (here / a).exists():
+            a = str(here / a)
+        argv.append(a)
+    with open(cell_dir.parent / f"{cell_dir.name}.external.log", "w") as fh:
+        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
 
 def run_cell(spec: CampaignSpec, cell: Cell, out_dir: str) -> dict:

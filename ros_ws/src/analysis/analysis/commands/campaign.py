@@ -1,4 +1,5 @@
-"""`mgncs campaign`: a controller through a matrix of cyber conditions, predicted against observed (analysis.campaign)."""
+"""`mgncs campaign`: a controller through a matrix of cyber conditions, predicted against observed
+(analysis.campaign)."""
 
 from __future__ import annotations
 
@@ -14,10 +15,11 @@ def register(sub) -> None:
                     "delay x jitter x loss x DoS -- on a Dask cluster: the analyser's verdict (exact constant-delay, "
                     "mean-square or periodic-DoS radius) and distance to the boundary, and the verdict of a run after "
                     "a kick of the MGC integrators (ROS 2 graph in lockstep, recorded; or the offline simulator). "
-                    "Writes campaign.csv, campaign.json, campaign.png, index.html and cells/<id>/ into --out. Exit status 0 when "
-                    "every judged cell agrees, 3 when some disagree, 1 when a cell failed to run.")
+                    "Writes campaign.csv, campaign.json, campaign.png, index.html and cells/<id>/ into --out. "
+                    "Exit status 0 when every judged cell agrees, 3 when some disagree, 1 when a cell failed to run.")
     p.add_argument("campaign", help="campaign file (.yaml) or built-in campaign name")
-    p.add_argument("--out", required=True, help="output directory (an existing campaign there is moved to OUT.previous)")
+    p.add_argument("--out", required=True,
+                   help="output directory (an existing campaign there is moved to OUT.previous)")
     p.add_argument("--runner", choices=["ros", "offline"], default=None,
                    help="override the file's runner: ros (mgncs run, recorded) or offline (hybrid simulator)")
     p.add_argument("--workers", type=int, default=None,
