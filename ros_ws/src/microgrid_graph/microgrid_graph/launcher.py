@@ -53,6 +53,9 @@ NODE_MODULES = {
 }
 RECORDER_MODULE = "microgrid_graph.nodes.recorder"
 RECORDER = "recorder"
+# --foxglove: the live view (Foxglove WebSocket), not a participant; stopped with the recorder
+LIVE_VIEW_MODULE = "microgrid_graph.nodes.live_view"
+LIVE_VIEW = "live_view"
 CLOCK_MODES = ("lockstep", "realtime")
 # Realtime: SCHED_FIFO priority asked for the reporters, the cyber link and the MGC (0: normal scheduling).
 DEFAULT_RT_PRIORITY = 10
@@ -192,7 +195,8 @@ class GraphRun:
                  rate: float | None = None, domain_id: int | None = None, isolation: bool = True, record: bool = True,
                  timeouts: dict | None = None, rt_priority: int = DEFAULT_RT_PRIORITY, auth: bool = True,
                  key_file: Path | None = None, overwrite: bool = True, summarise=None, log=print,
-                 respawn: dict[str, float] | None = None, hosts: str | None = None):
+                 respawn: dict[str, float] | None = None, hosts: str | None = None,
+                 live_view: tuple[str, int] | None = None):
         if clock not in CLOCK_MODES:
             raise LaunchError(f"--clock must be one of {', '.join(CLOCK_MODES)} (got {clock!r})")
         if rate is not None and not (math.isfinite(rate) and rate > 0):
@@ -213,6 +217,7 @@ class GraphRun:
             if not (math.isfinite(d) and d >= 0):
                 raise LaunchError(f"--respawn {n}:{d}: the delay must be >= 0 s")
         self.respawn = respawn
+        self.live_view = None if live_view is None else self._check_live_view(live_view, hosts)
         self.gaps: list[dict] = []
         self.base, self.scenario_raw = base, scenario_raw
         self.name = base.scenario.name
@@ -240,6 +245,21 @@ class GraphRun:
         self.write_errors: list[str] = []
         self.lingering: set[str] = set()  # nodes stopped because they had not exited after the run
         self.t0 = time.monotonic()
+
+    @staticmethod
+    def _check_live_view(live_view: tuple[str, int], hosts: str | None) -> tuple[str, int]:
+        from .live_channels import LiveViewError, check_free, check_port
+
+        if hosts is not None:
+            raise LaunchError("--foxglove with --hosts: not supported (the live view would listen inside a "
+                              "network namespace); run the live view on one host")
+        host, port = live_view
+        try:
+            port = check_port(port)
+            check_free(host, port)
+        except LiveViewError as exc:
+            raise LaunchError(str(exc)) from None
+        return host, port
 
     def config(self) -> RunConfig:
         """The run's configuration (what run_config.json holds)."""
@@ -308,6 +328,10 @@ class GraphRun:
             argv = [sys.executable, "-m", RECORDER_MODULE, "--ros-args", "-p", f"output:={self.out / 'run.mcap'}",
                     "-p", f"topics:={topics}"]
             plan.append(NodeProc(RECORDER, argv, logs / f"{RECORDER}.log"))
+        if self.live_view is not None:
+            host, port = self.live_view
+            argv = self._argv(LIVE_VIEW_MODULE, LIVE_VIEW, ["-p", f"host:={host}", "-p", f"port:={port}"])
+            plan.append(NodeProc(LIVE_VIEW, argv, logs / f"{LIVE_VIEW}.log"))
         plan.append(NodeProc(LINK, self._argv(NODE_MODULES[LINK], LINK, []), logs / f"{LINK}.log"))
         plan.append(NodeProc(MGC, self._argv(NODE_MODULES[MGC], MGC, []), logs / f"{MGC}.log"))
         plan.append(NodeProc(PCC_REPORTER, self._argv(NODE_MODULES[PCC_REPORTER], PCC_REPORTER, []),
@@ -323,7 +347,7 @@ class GraphRun:
         np_.log_path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(np_.log_path, "ab" if append else "wb")
         try:
-            if self.clock == "realtime" and self.rt_priority > 0 and np_.name not in (PLANT, RECORDER):
+            if self.clock == "realtime" and self.rt_priority > 0 and np_.name not in (PLANT, RECORDER, LIVE_VIEW):
                 env = {**env, RT_PRIORITY_ENV: str(self.rt_priority)}  # the report path: see protocol
             np_.proc = subprocess.Popen(np_.argv, env=env, stdin=subprocess.DEVNULL, stdout=fh,
                                         stderr=subprocess.STDOUT, preexec_fn=_pdeathsig, cwd=str(self.out))
@@ -567,7 +591,7 @@ class GraphRun:
                 if early:
                     raise _NodeFailed(self.nodes[early[0]])
             else:
-                others = [n for n in self.nodes.values() if n.name not in (PLANT, RECORDER)]
+                others = [n for n in self.nodes.values() if n.name not in (PLANT, RECORDER, LIVE_VIEW)]
                 if all(n.poll() is not None for n in others):
                     break
                 if now - plant_done_at > 15.0:

@@ -67,6 +67,9 @@ def register(sub) -> None:
                    help="minimum KEEP_LAST depth of the publishers (the recorded depth if larger)")
     p.add_argument("--allow-truncated", action="store_true", help="replay the complete chunks of a truncated file")
     p.add_argument("--json", action="store_true", help="print the counts as JSON")
+    from .ros import _foxglove_args
+
+    _foxglove_args(p)  # --foxglove: serve the recording to the Foxglove app instead of DDS
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("report", help="achieved h, tau, losses and operating point of a run recording")
@@ -153,6 +156,8 @@ def qos_from_recorded(profiles: list[dict], min_depth: int):
 def cmd_replay(args) -> int:
     if not args.rate > 0:
         raise BagError(f"--rate must be > 0 (got {args.rate})")
+    if args.foxglove is not None:
+        return replay_foxglove(args)
     meta = mcap_reader.channel_metadata(args.file, allow_truncated=args.allow_truncated)
     topics = sorted(meta) if args.topics is None else args.topics
     unknown = [t for t in topics if t not in meta]
@@ -249,6 +254,83 @@ def cmd_replay(args) -> int:
               + (f", {clock_count} /clock messages" if args.clock else ""))
         for t, n in counts.items():
             print(f"  {t}: {n}")
+    return 0
+
+
+def replay_foxglove(args) -> int:
+    """``mgncs replay FILE --foxglove [PORT]``: the live view's channels (microgrid_graph.live_channels)
+    served from the recording, paced by log time / --rate, without DDS. ``--wait-subscribers N`` waits
+    (up to --wait-timeout) until N channel subscriptions of WebSocket clients exist before the first
+    message, so that a viewer sees the run from its start."""
+    import threading
+
+    from microgrid_graph.live_channels import LiveServer, LiveViewError, check_free
+    from microgrid_graph.names import TOPIC_APPLIED, TOPIC_SAMPLE
+
+    from .ros import foxglove_target
+
+    host, port = foxglove_target(args)
+    meta = mcap_reader.channel_metadata(args.file, allow_truncated=args.allow_truncated)
+    if TOPIC_SAMPLE not in meta:
+        raise BagError(f"{args.file}: no {TOPIC_SAMPLE} in the recording (not a run of the graph?): nothing to show")
+    first = next(mcap_reader.iter_decoded(args.file, [TOPIC_SAMPLE], allow_truncated=args.allow_truncated), None)
+    if first is None:
+        raise BagError(f"{args.file}: {TOPIC_SAMPLE} holds no message: nothing to show")
+    generators = list(first.msg.generators)
+    # realtime runs record /plant/applied (the achieved application times); lockstep runs do not
+    realtime = next(mcap_reader.iter_raw(args.file, [TOPIC_APPLIED], allow_truncated=args.allow_truncated),
+                    None) is not None
+    subscribed = threading.Semaphore(0)
+
+    class Listener:  # foxglove.websocket.ServerListener (duck-typed; the SDK calls what exists)
+        def on_subscribe(self, client, channel):
+            subscribed.release()
+
+    try:
+        check_free(host, port)
+        server = LiveServer(generators, realtime=realtime, host=host, port=port, name="mgncs replay",
+                            listener=Listener())
+    except LiveViewError as exc:
+        raise BagError(str(exc)) from None
+    print(f"replay: serving {args.file} on {server.url} (Foxglove app: Open connection -> Foxglove WebSocket)",
+          flush=True)
+    counts: dict[str, int] = {t: 0 for t in server.topics()}
+    t_start = time.perf_counter()
+    try:
+        if args.wait_subscribers > 0:
+            deadline = time.monotonic() + args.wait_timeout
+            for _ in range(args.wait_subscribers):
+                if not subscribed.acquire(timeout=max(0.0, deadline - time.monotonic())):
+                    raise BagError(f"no {args.wait_subscribers} channel subscription(s) on {server.url} within "
+                                   f"{args.wait_timeout} s (--wait-subscribers)")
+        wall0 = log0 = None
+        for m in mcap_reader.iter_decoded(args.file, list(counts), allow_truncated=args.allow_truncated):
+            if wall0 is None:
+                wall0, log0 = time.perf_counter(), m.log_time_ns
+            due = wall0 + (m.log_time_ns - log0) / 1e9 / args.rate
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            server.publish(m.topic, m.msg)
+            counts[m.topic] += 1
+        # the server sends from its own threads: give them the time to empty the clients' queues
+        time.sleep(1.0)
+    except KeyboardInterrupt:
+        print("replay: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        summary = server.summary()
+        server.stop()
+    result = {"file": str(args.file), "rate": args.rate, "url": summary["url"], "read": counts,
+              "logged": summary["logged"], "elapsed_s": time.perf_counter() - t_start}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"replayed {sum(counts.values())} messages of {len(counts)} topics as "
+              f"{sum(summary['logged'].values())} messages on {len(summary['logged'])} Foxglove channels in "
+              f"{result['elapsed_s']:.2f} s (rate {args.rate:g})")
+        for c, n in summary["logged"].items():
+            print(f"  {c}: {n}")
     return 0
 
 

@@ -19,6 +19,32 @@ def _domain_args(p) -> None:
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the graph (default %(default)s)")
 
 
+def _foxglove_args(p) -> None:
+    """--foxglove [PORT] / --foxglove-host (also used by `mgncs replay`)."""
+    from microgrid_graph.live_channels import DEFAULT_HOST, DEFAULT_PORT
+
+    p.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, default=None, metavar="PORT",
+                   help="stream a live view over the Foxglove WebSocket protocol on PORT (default "
+                   f"{DEFAULT_PORT}): open it in the Foxglove app as ws://localhost:PORT; layout: "
+                   "docs/foxglove/mgncs_layout.json")
+    p.add_argument("--foxglove-host", default=DEFAULT_HOST, metavar="ADDRESS",
+                   help="address the live view listens on (default %(default)s; 0.0.0.0: every interface)")
+
+
+def foxglove_target(args) -> tuple[str, int] | None:
+    """(host, port) of --foxglove, checked (bad number -> a UserError naming the option), or None."""
+    from microgrid_graph.live_channels import LiveViewError, check_port
+
+    from ..cli import UserError
+
+    if args.foxglove is None:
+        return None
+    try:
+        return args.foxglove_host, check_port(args.foxglove)
+    except LiveViewError as exc:
+        raise UserError(str(exc)) from None
+
+
 def register(sub) -> None:
     p = sub.add_parser("run", help="run a scenario through the ROS 2 graph (every node its own OS process)")
     p.add_argument("scenario", help="built-in scenario name or scenario file (.yaml)")
@@ -45,6 +71,7 @@ def register(sub) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="realtime: SCHED_FIFO priority for the reporters, the cyber link and the MGC, if the "
                    "system permits it (default 10; 0: normal scheduling)")
+    _foxglove_args(p)
     p.add_argument("--no-plot", action="store_true")
     p.add_argument("--no-overwrite", action="store_true",
                    help="refuse to run into an existing run directory (default: move it aside to OUT.previous)")
@@ -127,7 +154,7 @@ def cmd_run(args) -> int:
                        domain_id=args.domain_id, isolation=not args.no_isolation, record=not args.no_record,
                        auth=not args.no_auth, key_file=args.key_file, overwrite=not args.no_overwrite,
                        summarise=partial(summarise_run, plots=not args.no_plot), respawn=respawn, hosts=args.hosts,
-                       **sched)
+                       live_view=foxglove_target(args), **sched)
         if args.prepare_only:
             _print_plan(run.prepare(), args)
             return 0
@@ -135,6 +162,9 @@ def cmd_run(args) -> int:
             if not (Path(args.out) / "plant_trajectory.npz").exists():
                 raise UserError(f"{args.out} has no plant_trajectory.npz (did the plant run with output_dir there?)")
             return run.summarise_existing().exit_code
+        if run.live_view is not None:
+            print(f"mgncs run: live view on ws://{run.live_view[0]}:{run.live_view[1]} (Foxglove app: Open connection "
+                  "-> Foxglove WebSocket; layout docs/foxglove/mgncs_layout.json)", flush=True)
         outcome = run.run()
     except LaunchError as exc:
         raise UserError(str(exc)) from None
