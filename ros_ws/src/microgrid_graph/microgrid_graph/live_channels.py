@@ -23,6 +23,7 @@ channel                    from                         one message per
 
 from __future__ import annotations
 
+import errno
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -196,8 +197,10 @@ def check_free(host: str, port: int, option: str = "--foxglove") -> None:
         try:
             s.bind(addr)
         except OSError as exc:
-            why = "in use" if exc.errno == 98 else (exc.strerror or str(exc))
-            raise LiveViewError(f"{option} {port}: cannot listen on {host}:{port}: {why}") from None
+            if exc.errno == errno.EADDRINUSE:
+                raise LiveViewError(f"{option} {port}: cannot listen on {host}:{port}: in use") from None
+            raise LiveViewError(f"--foxglove-host {host}: cannot listen on {host}:{port}: "
+                                f"{exc.strerror or exc}") from None
 
 
 @dataclass
