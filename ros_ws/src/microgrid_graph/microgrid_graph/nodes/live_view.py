@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     summary = {"node": NAME, **server.summary(), "received": received, "errors": errors,
-               "wall_s": time.monotonic() - t0}
+               "wall_s": time.monotonic() - t0, "cpu_s": time.process_time()}
     server.stop()
     if out:
         try:
