@@ -17,6 +17,7 @@ import sys
 COMMAND_MODULES = [
     "analysis.commands.plant",
     "analysis.commands.region",
+    "analysis.commands.boundary",
     "analysis.commands.dos",
     "analysis.commands.simulate",
     "analysis.commands.montecarlo",

@@ -109,14 +109,21 @@ def _h_tau(h_s, tau_s) -> tuple[float, float]:
 class _ExpmAction:
     """v ↦ e^{Mt} v for a fixed sparse M (the augmented [[A, B], [0, 0]]) and several fixed t."""
 
-    def __init__(self, M: scipy.sparse.csr_array):
-        self.M = M
-        self.N = M.shape[0]
-        self.trace = float(M.diagonal().sum())
-        self.mu = self.trace / self.N
-        # the same shift by the mean eigenvalue (trace/N) that expm_multiply does
-        self.Ms = (M - self.mu * scipy.sparse.eye_array(self.N, format="csr")).tocsr()
-        self.norm1 = float(abs(self.Ms).sum(axis=0).max()) if self.Ms.nnz else 0.0
+    def __init__(self, M: scipy.sparse.csr_array | None = None, *, A_op=None, B=None):
+        if M is not None:
+            self.M = M
+            self.N = M.shape[0]
+            self.trace = float(M.diagonal().sum())
+            self.mu = self.trace / self.N
+            # the same shift by the mean eigenvalue (trace/N) that expm_multiply does
+            self.Ms = (M - self.mu * scipy.sparse.eye_array(self.N, format="csr")).tocsr()
+            self.norm1 = float(abs(self.Ms).sum(axis=0).max()) if self.Ms.nnz else 0.0
+        else:  # A given as an operator: the augmented generator as an operator, exact trace and 1-norm
+            self.M = None
+            self.N = A_op.shape[0] + B.shape[1]
+            self.trace, self.norm1 = _operator_diag_and_norm(A_op, B)
+            self.mu = self.trace / self.N
+            self.Ms = _AugmentedOperator(A_op, B, self.mu)
         self._params: dict[float, tuple[int, int]] = {}
 
     def _steps(self, t: float) -> tuple[int, int]:
@@ -136,9 +143,176 @@ class _ExpmAction:
         if t == 0.0:
             return v
         if _fragment_3_1 is None:  # scipy without the internals (tested by monkeypatching)
+            if self.M is None:
+                op = _AugmentedOperator(self.Ms.A, self.Ms.B, 0.0) * t
+                return scipy.sparse.linalg.expm_multiply(op, v, traceA=self.trace * t)
             return scipy.sparse.linalg.expm_multiply(self.M * t, v, traceA=self.trace * t)
         m_star, s = self._steps(t)
         return _expm_multiply_simple_core(self.Ms, v, t, self.mu, m_star, s, 2.0**-53)
+
+
+# ----------------------------------------------------------------------------------------------
+# a state matrix given in descriptor form (large networked plants)
+# ----------------------------------------------------------------------------------------------
+
+
+class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
+    """v ↦ (Fx − Fy Gy⁻¹ Gx) v for sparse Fx, Fy, Gx, Gy, with one SuperLU factorisation of Gy.
+
+    The Kron reduction of a DAE x' = Fx x + Fy y, 0 = Gx x + Gy y. When the algebraic part couples
+    everything (a meshed network) the reduced matrix is dense, while its factors are sparse: this applies
+    it (and its transpose, by a transposed solve, which expm_multiply's norm estimates need) without
+    forming it. Also the output map Hx − Hy Gy⁻¹ Gx: pass Hx, Hy as Fx, Fy and `lu=` the same factor."""
+
+    def __init__(self, Fx, Fy, Gx, Gy=None, *, lu=None):
+        self.Fx = scipy.sparse.csr_array(Fx, dtype=float)
+        self.Fy = scipy.sparse.csr_array(Fy, dtype=float)
+        self.Gx = scipy.sparse.csr_array(Gx, dtype=float)
+        if lu is None:
+            if Gy is None:
+                raise ValueError("give Gy or its factorisation lu")
+            Gy = scipy.sparse.csc_array(Gy, dtype=float)
+            if Gy.shape[0] != Gy.shape[1] or Gy.shape[0] != self.Gx.shape[0]:
+                raise ValueError(f"Gy has shape {Gy.shape}, expected ({self.Gx.shape[0]}, {self.Gx.shape[0]})")
+            lu = scipy.sparse.linalg.splu(Gy)
+        self.lu = lu
+        nr, nc = self.Fx.shape
+        if self.Fy.shape != (nr, self.Gx.shape[0]) or self.Gx.shape[1] != nc:
+            raise ValueError(f"descriptor blocks do not fit: Fx {self.Fx.shape}, Fy {self.Fy.shape}, "
+                             f"Gx {self.Gx.shape}")
+        super().__init__(dtype=np.dtype(float), shape=(nr, nc))
+        self._diag = self._norm1 = None
+
+    def _solve(self, b, trans="N"):
+        if np.iscomplexobj(b):  # SuperLU holds a real factor
+            return self.lu.solve(np.ascontiguousarray(b.real), trans) + 1j * self.lu.solve(
+                np.ascontiguousarray(b.imag), trans)
+        return self.lu.solve(np.ascontiguousarray(b), trans)
+
+    def _matvec(self, v):
+        v = np.asarray(v).reshape(-1)
+        return self.Fx @ v - self.Fy @ self._solve(self.Gx @ v)
+
+    def _matmat(self, V):
+        return self.Fx @ V - self.Fy @ self._solve(self.Gx @ V)
+
+    def _rmatvec(self, v):
+        v = np.asarray(v).reshape(-1)
+        return self.Fx.T @ v - self.Gx.T @ self._solve(self.Fy.T @ v, "T")
+
+    def _rmatmat(self, V):
+        return self.Fx.T @ V - self.Gx.T @ self._solve(self.Fy.T @ V, "T")
+
+    def _adjoint(self):
+        return _Adjoint(self)
+
+    def columns(self, chunk: int = 256):
+        """(j0, dense block of columns j0 .. j0 + chunk − 1) over all columns: O(n·chunk) memory."""
+        n = self.shape[1]
+        for j0 in range(0, n, chunk):
+            j1 = min(n, j0 + chunk)
+            E = scipy.sparse.csr_array((np.ones(j1 - j0), (np.arange(j0, j1), np.arange(j1 - j0))), shape=(n, j1 - j0))
+            yield j0, (self.Fx @ E).toarray() - self.Fy @ self._solve((self.Gx @ E).toarray())
+
+    def _stats(self) -> None:
+        """Exact diagonal and column 1-norms, column block by column block (square operators)."""
+        n = self.shape[0]
+        diag, colsum = np.empty(n), np.empty(n)
+        for j0, block in self.columns():
+            j1 = j0 + block.shape[1]
+            diag[j0:j1] = block[np.arange(j0, j1), np.arange(j1 - j0)]
+            colsum[j0:j1] = np.abs(block).sum(axis=0)
+        self._diag, self._colsum = diag, colsum
+
+    def diagonal(self) -> np.ndarray:
+        if self._diag is None:
+            self._stats()
+        return self._diag
+
+    def column_abs_sums(self) -> np.ndarray:
+        if self._diag is None:
+            self._stats()
+        return self._colsum
+
+    def toarray(self) -> np.ndarray:
+        """The dense matrix (small systems and checks only)."""
+        out = np.empty(self.shape)
+        for j0, block in self.columns():
+            out[:, j0:j0 + block.shape[1]] = block
+        return out
+
+
+class _Adjoint(scipy.sparse.linalg.LinearOperator):
+    def __init__(self, op):
+        self.op = op
+        super().__init__(dtype=op.dtype, shape=(op.shape[1], op.shape[0]))
+
+    def _matvec(self, v):
+        return self.op._rmatvec(v)
+
+    def _matmat(self, V):
+        return self.op._rmatmat(V)
+
+    def _rmatvec(self, v):
+        return self.op._matvec(v)
+
+    def _rmatmat(self, V):
+        return self.op._matmat(V)
+
+    def _adjoint(self):
+        return self.op
+
+
+class _AugmentedOperator(scipy.sparse.linalg.LinearOperator):
+    """[[A, B], [0, 0]] − μI for an operator A (the Van Loan generator, shifted as expm_multiply shifts it)."""
+
+    def __init__(self, A, B, mu: float):
+        self.A, self.B, self.mu = A, B, float(mu)
+        self.n, self.m = A.shape[0], B.shape[1]
+        N = self.n + self.m
+        super().__init__(dtype=np.dtype(float), shape=(N, N))
+
+    def _matmat(self, V):
+        n = self.n
+        out = -self.mu * np.asarray(V, dtype=np.result_type(V, float))
+        out[:n] += self.A @ V[:n] + self.B @ V[n:]
+        return out
+
+    def _matvec(self, v):
+        return self._matmat(np.asarray(v).reshape(-1, 1)).reshape(-1)
+
+    def _rmatmat(self, V):
+        n = self.n
+        out = -self.mu * np.asarray(V, dtype=np.result_type(V, float))
+        out[:n] += self.A.T @ V[:n]
+        out[n:] += self.B.T @ V[:n]
+        return out
+
+    def _rmatvec(self, v):
+        return self._rmatmat(np.asarray(v).reshape(-1, 1)).reshape(-1)
+
+    def _adjoint(self):
+        return _Adjoint(self)
+
+
+def _operator_diag_and_norm(A, B) -> tuple[float, float]:
+    """trace(A) and the exact 1-norm of [[A, B], [0, 0]] − (trace/N)·I for an operator A (DescriptorOperator:
+    its exact diagonal and column sums; another LinearOperator: from its columns, n applications)."""
+    n, m = A.shape[0], B.shape[1]
+    N = n + m
+    if isinstance(A, DescriptorOperator):
+        diag = A.diagonal()
+        trace = float(diag.sum())
+        mu = trace / N
+        col = A.column_abs_sums() - np.abs(diag) + np.abs(diag - mu)
+    else:
+        cols = np.column_stack([A @ e for e in np.eye(n)])
+        diag = np.diag(cols).copy()
+        trace = float(diag.sum())
+        mu = trace / N
+        col = np.abs(cols).sum(axis=0) - np.abs(diag) + np.abs(diag - mu)
+    Bcol = np.asarray(abs(B).sum(axis=0)).ravel() + abs(mu)
+    return trace, float(max(col.max(initial=0.0), Bcol.max(initial=0.0)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,15 +352,22 @@ class MatrixFreeEvaluator:
     def __init__(self, A, B, C=None, K=None, controller: Sequence | Callable | None = None, *,
                  dense_below: int = DENSE_BELOW, k: int = 6, ncv: int | None = None, tol: float = 0.0,
                  maxiter: int | None = None, name: str | None = None):
-        A = _matrix("A", A, sparse_ok=True)
+        self._A_is_op = isinstance(A, scipy.sparse.linalg.LinearOperator)
+        if not self._A_is_op:
+            A = _matrix("A", A, sparse_ok=True)
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square (got shape {A.shape})")
         n = A.shape[0]
-        B = _matrix("B", B, (n, None))
+        B = _matrix("B", B, (n, None), sparse_ok=True)
         m = B.shape[1]
         self.n, self.m = n, m
         self.A, self.B = A, B
-        self.C = None if C is None else _matrix("C", C, (None, n), sparse_ok=True)
+        if isinstance(C, scipy.sparse.linalg.LinearOperator):
+            if C.shape[1] != n:
+                raise ValueError(f"C has shape {C.shape}, expected (*, {n})")
+            self.C = C
+        else:
+            self.C = None if C is None else _matrix("C", C, (None, n), sparse_ok=True)
         p = n if self.C is None else self.C.shape[0]
         if (K is None) == (controller is None):
             raise ValueError("give exactly one of K (static feedback) or controller=(Ac, Bc, Cc, Dc)")
@@ -195,8 +376,9 @@ class MatrixFreeEvaluator:
         if controller is not None and not callable(controller) and len(controller) != 4:
             raise ValueError("controller must be (Ac, Bc, Cc, Dc) or a callable h_s -> (Ac, Bc, Cc, Dc)")
         self._blocks_cache: dict[float, tuple] = {}
+        self._ctrl_cache: dict[float, tuple] = {}
         if controller is not None and not callable(controller):
-            self._blocks(1.0)  # check the shapes now
+            self._ctrl(1.0)  # check the shapes now
         self.dense_below = int(dense_below)
         self.k, self.ncv, self.tol, self.maxiter = int(k), ncv, float(tol), maxiter
         self.name = name
@@ -207,32 +389,54 @@ class MatrixFreeEvaluator:
 
     # -- controller blocks -----------------------------------------------------------------------
 
-    def _times_C(self, M: np.ndarray) -> np.ndarray:
-        """M @ C as a dense (rows × n) array (C sparse, dense or the implicit identity)."""
-        if self.C is None:
-            return M
-        return np.asarray((self.C.T @ M.T).T)
-
-    def _blocks(self, h: float) -> tuple:
-        """(Kx, Kxi, Ac, BcC) at h: u_k = Kx x_k + Kxi ξ_k, ξ_{k+1} = Ac ξ_k + BcC x_k (Kx, BcC dense, n columns)."""
-        hit = self._blocks_cache.get(h)
+    def _ctrl(self, h: float) -> tuple:
+        """(Dc, Cc, Ac, Bc) at h on the measurement y = C x (sparse where given sparse); static K is
+        Dc = −K with no ξ."""
+        hit = self._ctrl_cache.get(h)
         if hit is not None:
             return hit
-        n, m = self.n, self.m
-        p = n if self.C is None else self.C.shape[0]
+        m = self.m
+        p = self.n if self.C is None else self.C.shape[0]
         if self.K is not None:
-            out = (-self._times_C(self.K), np.zeros((m, 0)), np.zeros((0, 0)), np.zeros((0, n)))
+            out = (-self.K, np.zeros((m, 0)), np.zeros((0, 0)), np.zeros((0, p)))
         else:
             ctrl = self.controller(h) if callable(self.controller) else self.controller
             if len(ctrl) != 4:
                 raise ValueError("controller must be (Ac, Bc, Cc, Dc)")
-            Ac = np.asarray(ctrl[0], dtype=float)
-            q = 0 if Ac.size == 0 else Ac.shape[0]
-            Ac = _matrix("Ac", Ac.reshape(0, 0) if q == 0 else Ac, (q, q))
-            Bc = _matrix("Bc", np.asarray(ctrl[1], dtype=float).reshape(0, p) if q == 0 else ctrl[1], (q, p))
-            Cc = _matrix("Cc", np.asarray(ctrl[2], dtype=float).reshape(m, 0) if q == 0 else ctrl[2], (m, q))
-            Dc = _matrix("Dc", ctrl[3], (m, p))
-            out = (self._times_C(Dc), Cc, Ac, self._times_C(Bc))
+            Ac = ctrl[0] if scipy.sparse.issparse(ctrl[0]) else np.asarray(ctrl[0], dtype=float)
+            q = 0 if np.prod(Ac.shape) == 0 else Ac.shape[0]
+            Ac = _matrix("Ac", Ac.reshape(0, 0) if q == 0 else Ac, (q, q), sparse_ok=True)
+            Bc = _matrix("Bc", np.zeros((0, p)) if q == 0 else ctrl[1], (q, p), sparse_ok=True)
+            Cc = _matrix("Cc", np.zeros((m, 0)) if q == 0 else ctrl[2], (m, q), sparse_ok=True)
+            Dc = _matrix("Dc", ctrl[3], (m, p), sparse_ok=True)
+            out = (Dc, Cc, Ac, Bc)
+        if len(self._ctrl_cache) > 64:
+            self._ctrl_cache.clear()
+        self._ctrl_cache[h] = out
+        return out
+
+    def _n_xi(self, h: float) -> int:
+        return self._ctrl(h)[2].shape[0]
+
+    @staticmethod
+    def _dense_of(M) -> np.ndarray:
+        if isinstance(M, scipy.sparse.linalg.LinearOperator):
+            return M.toarray() if hasattr(M, "toarray") else M @ np.eye(M.shape[1])
+        return M.toarray() if scipy.sparse.issparse(M) else np.asarray(M)
+
+    def _dense_A(self) -> np.ndarray:
+        if getattr(self, "_A_dense", None) is None:
+            self._A_dense = self._dense_of(self.A)
+        return self._A_dense
+
+    def _blocks(self, h: float) -> tuple:
+        """(Kx, Kxi, Ac, BcC) dense at h, for the dense path: u_k = Kx x_k + Kxi ξ_k, ξ_{k+1} = Ac ξ_k + BcC x_k."""
+        hit = self._blocks_cache.get(h)
+        if hit is not None:
+            return hit
+        Dc, Cc, Ac, Bc = (self._dense_of(X) for X in self._ctrl(h))
+        C = np.eye(self.n) if self.C is None else self._dense_of(self.C)
+        out = (Dc @ C, Cc, Ac, Bc @ C)
         if len(self._blocks_cache) > 64:
             self._blocks_cache.clear()
         self._blocks_cache[h] = out
@@ -242,12 +446,15 @@ class MatrixFreeEvaluator:
 
     def _dense_evaluator(self) -> NcsEvaluator:
         if self._dense is None:
-            A = self.A.toarray()
-            C = None if self.C is None else (self.C.toarray() if scipy.sparse.issparse(self.C) else self.C)
+            A, B = self._dense_A(), self._dense_of(self.B)
+            C = None if self.C is None else self._dense_of(self.C)
             if self.K is not None:
-                self._dense = NcsEvaluator(A, self.B, C, K=self.K, threads=1, name=self.name)
+                self._dense = NcsEvaluator(A, B, C, K=self.K, threads=1, name=self.name)
             else:
-                self._dense = NcsEvaluator(A, self.B, C, controller=self.controller, threads=1, name=self.name)
+                ctl = self.controller
+                dense_ctl = (lambda h: tuple(self._dense_of(X) for X in ctl(h))) if callable(ctl) else \
+                    tuple(self._dense_of(X) for X in ctl)
+                self._dense = NcsEvaluator(A, B, C, controller=dense_ctl, threads=1, name=self.name)
         return self._dense
 
     def _dense_details(self, h: float, tau: float) -> RhoDetails:
@@ -255,7 +462,8 @@ class MatrixFreeEvaluator:
         Kx, Kxi, Ac, BcC = self._blocks(h)
         # the full lifted matrix in the original coordinates (the form the eigenvector is reported in):
         # static K is C = I, Dc = Kx, no ξ; a dynamic controller is C = I with Bc = BcC, Dc = Kx
-        M = transition_matrix_dynamic(self.A.toarray(), self.B, np.eye(self.n), Ac, BcC, Kxi, Kx, h, tau)
+        M = transition_matrix_dynamic(self._dense_A(), self._dense_of(self.B), np.eye(self.n), Ac, BcC, Kxi, Kx,
+                                      h, tau)
         w, V = np.linalg.eig(M)
         i = _pick(w)
         v = V[:, i] / np.linalg.norm(V[:, i])
@@ -267,23 +475,27 @@ class MatrixFreeEvaluator:
     def _action(self) -> _ExpmAction:
         if self._expm is None:
             m = self.m
-            aug = scipy.sparse.block_array([[self.A, scipy.sparse.csr_array(self.B)],
-                                            [None, scipy.sparse.csr_array((m, m))]], format="csr")
-            self._expm = _ExpmAction(aug)
+            if self._A_is_op:
+                self._expm = _ExpmAction(A_op=self.A, B=self.B)
+            else:
+                aug = scipy.sparse.block_array([[self.A, scipy.sparse.csr_array(self.B)],
+                                                [None, scipy.sparse.csr_array((m, m))]], format="csr")
+                self._expm = _ExpmAction(aug)
         return self._expm
 
     def lifted_size(self, h_s: float, tau_s: float) -> int:
         """n + q + d·m at (h, τ)."""
         h, tau = _h_tau(h_s, tau_s)
-        return self.n + self._blocks(h)[2].shape[0] + split_delay(h, tau)[0] * self.m
+        return self.n + self._n_xi(h) + split_delay(h, tau)[0] * self.m
 
     def operator(self, h_s: float, tau_s: float) -> scipy.sparse.linalg.LinearOperator:
         """The lifted map at (h, τ) as a real LinearOperator on [x; ξ; u_{k−1}; …; u_{k−d}]."""
         h, tau = _h_tau(h_s, tau_s)
         d, tp = split_delay(h, tau)
-        Kx, Kxi, Ac, BcC = self._blocks(h)
+        Dc, Cc, Ac, Bc = self._ctrl(h)
         n, m, q = self.n, self.m, Ac.shape[0]
         N = n + q + d * m
+        C = self.C
         act = self._action()
         t_old, t_new = tp, h - tp  # the pieces [0, τ′) and [τ′, h)
         buf = np.empty(n + m)
@@ -293,7 +505,8 @@ class MatrixFreeEvaluator:
             self.n_applications += 1
             x, xi = z[:n], z[n : n + q]
             us = z[n + q :].reshape(d, m)  # us[i] = u_{k−1−i}
-            u_new = Kx @ x + Kxi @ xi
+            y_meas = x if C is None else C @ x
+            u_new = Dc @ y_meas + Cc @ xi
             old, new = (us[0], u_new) if d == 1 else (us[d - 1], us[d - 2])
             buf[:n], buf[n:] = x, old
             y = np.array(act(buf.copy(), t_old))
@@ -302,7 +515,7 @@ class MatrixFreeEvaluator:
             out = np.empty(N)
             out[:n] = y[:n]
             if q:
-                out[n : n + q] = Ac @ xi + BcC @ x
+                out[n : n + q] = Ac @ xi + Bc @ y_meas
             out[n + q : n + q + m] = u_new
             out[n + q + m :] = us[: d - 1].ravel()
             return out
@@ -332,7 +545,7 @@ class MatrixFreeEvaluator:
             M = np.column_stack([op.matvec(e) for e in np.eye(N)])
             w, V = np.linalg.eig(M)
         else:
-            v0 = self._adapt_v0(v0, self.n + self._blocks(h)[2].shape[0], N)
+            v0 = self._adapt_v0(v0, self.n + self._n_xi(h), N)
             ncv = self.ncv if self.ncv is not None else min(N - 1, max(2 * self.k + 1, 30))
             try:
                 w, V = scipy.sparse.linalg.eigs(op, k=self.k, which="LM", v0=v0, ncv=ncv, tol=self.tol,
