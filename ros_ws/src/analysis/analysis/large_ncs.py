@@ -44,6 +44,12 @@ class LargeNcs:
         return _stacked_controller(self._params, self.net.M, h_s)
 
     def evaluator(self, dense_below: int = DENSE_BELOW, **kw) -> MatrixFreeEvaluator:
+        """ARPACK defaults for these plants: k = 6 in a Krylov space of 80 at tol 1e-10. The M copies put
+        clusters of nearly equal eigenvalues at the top of the spectrum; measured at M = 29 (n = 1014),
+        (0.2 s, 0.1 s): ncv 30, tol 0 (the matrix_free default) 1734 applications; ncv 80, tol 1e-10: 950,
+        ρ within 1.2e-14 of the dense value (residual 2.4e-14); k = 1 (ncv 60) 448 but ρ off by 5.7e-9."""
+        kw.setdefault("ncv", 80)
+        kw.setdefault("tol", 1e-10)
         return MatrixFreeEvaluator(self.A, self.B, self.C, controller=self.controller, dense_below=dense_below,
                                    name=self.name, **kw)
 
@@ -83,9 +89,9 @@ def measurement_selector(net: NetworkedMicrogrids, tie_bias_pu: np.ndarray) -> s
     return sp.csr_array((v, (r, c)), shape=(M * per, M * per + M))
 
 
-def networked_ncs(spec: NetworkSpec, tie_bias_pu: float | None = None) -> LargeNcs:
+def networked_ncs(spec: NetworkSpec, tie_bias_pu: float | None = None, reference: str = "coi") -> LargeNcs:
     """The networked microgrids of `spec` with their controllers (see the module docstring)."""
-    net, model = build_networked(spec)
+    net, model = build_networked(spec, reference)
     if spec.mgc != "per_microgrid":
         raise ValueError(f"mgc={spec.mgc!r}: only one MGC per microgrid ('per_microgrid') is implemented in the "
                          "NCS model")
@@ -101,7 +107,7 @@ def networked_ncs(spec: NetworkSpec, tie_bias_pu: float | None = None) -> LargeN
         if not np.isfinite(tie_bias_pu) or tie_bias_pu < 0:
             raise ValueError(f"tie_bias_pu must be finite and >= 0 (got {tie_bias_pu!r})")
         beta = np.full(net.M, float(tie_bias_pu))
-    A = DescriptorOperator(model.Fx, model.Fy, model.Gx, model.Gy)
+    A = DescriptorOperator(model.Fx, model.Fy, model.Gx, model.Gy, low_rank=model.low_rank)
     S = measurement_selector(net, beta)
     C = DescriptorOperator(S @ model.Hx, S @ model.Hy, model.Gx, lu=A.lu)
     name = f"{net.M} x {net.base_case.name} ({spec.topology}, n = {model.n})"

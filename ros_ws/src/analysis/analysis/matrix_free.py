@@ -157,14 +157,16 @@ class _ExpmAction:
 
 
 class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
-    """v ↦ (Fx − Fy Gy⁻¹ Gx) v for sparse Fx, Fy, Gx, Gy, with one SuperLU factorisation of Gy.
+    """v ↦ (Fx − Fy Gy⁻¹ Gx − U Wᵀ) v for sparse Fx, Fy, Gx, Gy, with one SuperLU factorisation of Gy.
 
     The Kron reduction of a DAE x' = Fx x + Fy y, 0 = Gx x + Gy y. When the algebraic part couples
     everything (a meshed network) the reduced matrix is dense, while its factors are sparse: this applies
     it (and its transpose, by a transposed solve, which expm_multiply's norm estimates need) without
-    forming it. Also the output map Hx − Hy Gy⁻¹ Gx: pass Hx, Hy as Fx, Fy and `lu=` the same factor."""
+    forming it. Also the output map Hx − Hy Gy⁻¹ Gx: pass Hx, Hy as Fx, Fy and `lu=` the same factor.
+    `low_rank=(U, W)` (n × k each, k small) subtracts U Wᵀ: a rank-k change of coordinates (such as the
+    removal of an absolute-angle mode) that would fill a sparse Fx if it were multiplied out."""
 
-    def __init__(self, Fx, Fy, Gx, Gy=None, *, lu=None):
+    def __init__(self, Fx, Fy, Gx, Gy=None, *, lu=None, low_rank=None):
         self.Fx = scipy.sparse.csr_array(Fx, dtype=float)
         self.Fy = scipy.sparse.csr_array(Fy, dtype=float)
         self.Gx = scipy.sparse.csr_array(Gx, dtype=float)
@@ -182,6 +184,18 @@ class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
                              f"Gx {self.Gx.shape}")
         super().__init__(dtype=np.dtype(float), shape=(nr, nc))
         self._diag = self._norm1 = None
+        self.U = self.W = None
+        if low_rank is not None:
+            U, W = (np.asarray(X.toarray() if scipy.sparse.issparse(X) else X, dtype=float) for X in low_rank)
+            U, W = U.reshape(nr, -1), W.reshape(nc, -1)
+            if U.shape[1] != W.shape[1]:
+                raise ValueError(f"low_rank: U {U.shape} and W {W.shape} must have the same number of columns")
+            self.U, self.W = U, W
+
+    def _lr(self, V, adjoint: bool = False):
+        if self.U is None:
+            return 0.0
+        return self.W @ (self.U.T @ V) if adjoint else self.U @ (self.W.T @ V)
 
     def _solve(self, b, trans="N"):
         if np.iscomplexobj(b):  # SuperLU holds a real factor
@@ -191,17 +205,17 @@ class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
 
     def _matvec(self, v):
         v = np.asarray(v).reshape(-1)
-        return self.Fx @ v - self.Fy @ self._solve(self.Gx @ v)
+        return self.Fx @ v - self.Fy @ self._solve(self.Gx @ v) - self._lr(v)
 
     def _matmat(self, V):
-        return self.Fx @ V - self.Fy @ self._solve(self.Gx @ V)
+        return self.Fx @ V - self.Fy @ self._solve(self.Gx @ V) - self._lr(V)
 
     def _rmatvec(self, v):
         v = np.asarray(v).reshape(-1)
-        return self.Fx.T @ v - self.Gx.T @ self._solve(self.Fy.T @ v, "T")
+        return self.Fx.T @ v - self.Gx.T @ self._solve(self.Fy.T @ v, "T") - self._lr(v, True)
 
     def _rmatmat(self, V):
-        return self.Fx.T @ V - self.Gx.T @ self._solve(self.Fy.T @ V, "T")
+        return self.Fx.T @ V - self.Gx.T @ self._solve(self.Fy.T @ V, "T") - self._lr(V, True)
 
     def _adjoint(self):
         return _Adjoint(self)
@@ -212,7 +226,10 @@ class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
         for j0 in range(0, n, chunk):
             j1 = min(n, j0 + chunk)
             E = scipy.sparse.csr_array((np.ones(j1 - j0), (np.arange(j0, j1), np.arange(j1 - j0))), shape=(n, j1 - j0))
-            yield j0, (self.Fx @ E).toarray() - self.Fy @ self._solve((self.Gx @ E).toarray())
+            block = (self.Fx @ E).toarray() - self.Fy @ self._solve((self.Gx @ E).toarray())
+            if self.U is not None:
+                block -= self.U @ self.W[j0:j1].T
+            yield j0, block
 
     def _stats(self) -> None:
         """Exact diagonal and column 1-norms, column block by column block (square operators)."""

@@ -20,7 +20,8 @@ operating point, exact to rounding; the ties add a constant block to Gy). Elimin
 A = Fx − Fy Gy⁻¹ Gx, which is dense when the copies are coupled through the network, so it is never formed for
 large M: `analysis.matrix_free.DescriptorOperator` applies it with one sparse LU of Gy. As in
 `sim_plant.linearize`, the system's one absolute-angle mode (all angles shifted together) is removed by
-referring every angle to mg1's first generator.
+referring every angle to the centre of inertia (or to mg1's first generator, the coordinates of
+`sim_plant.linearize`).
 """
 
 from __future__ import annotations
@@ -120,6 +121,7 @@ class DescriptorModel:
     state_names: list[str]
     input_names: list[str]
     output_names: list[str]
+    low_rank: tuple[np.ndarray, np.ndarray] | None = None  # (U, W): A = Fx − Fy Gy⁻¹ Gx − U Wᵀ
     meta: dict = field(default_factory=dict)
 
     @property
@@ -130,16 +132,22 @@ class DescriptorModel:
         """(A, B, C) dense, for small systems and checks only (A is n × n)."""
         lu = spla.splu(self.Gy)
         sx = lu.solve(self.Gx.toarray())
-        return (self.Fx.toarray() - self.Fy @ sx, self.Fu.toarray(), self.Hx.toarray() - self.Hy @ sx)
+        A = self.Fx.toarray() - self.Fy @ sx
+        if self.low_rank is not None:
+            A -= self.low_rank[0] @ self.low_rank[1].T
+        return A, self.Fu.toarray(), self.Hx.toarray() - self.Hy @ sx
 
 
 class NetworkedMicrogrids:
     """M copies of a case joined by tie lines: the models, the power flow, the operating point and the
     sparse linear model (`descriptor()`)."""
 
-    def __init__(self, spec: NetworkSpec):
+    def __init__(self, spec: NetworkSpec, reference: str = "coi"):
         spec.check()
+        if reference not in ("coi", "machine"):
+            raise CaseError("reference", f"must be 'coi' or 'machine' (got {reference!r})")
         self.spec = spec
+        self.reference = reference
         base = load_case(spec.case) if isinstance(spec.case, str) else spec.case
         self.base_case = base
         M = self.M = spec.n_microgrids
@@ -351,8 +359,9 @@ class NetworkedMicrogrids:
         return sp.csr_array((v, (r, c)), shape=(M, M * 2 * nb))
 
     # --- the linear model -------------------------------------------------------------------------
-    def descriptor(self) -> DescriptorModel:
-        """The sparse linear model about the operating point, the absolute-angle mode removed."""
+    def jacobians(self) -> dict[str, sp.csr_array]:
+        """Fx, Fy, Fu, Gx, Gy, Hx, Hy of the whole DAE (`residual`, and outputs then p_tie per copy) at the
+        operating point, in the models' own states (absolute angles), sparse."""
         from .linearize import _jacobians
 
         ops = self.ops if self.ops is not None else self.initialise()
@@ -373,38 +382,62 @@ class NetworkedMicrogrids:
         Gy = (Gy + sp.csr_array((v, (r, c)), shape=Gy.shape)).tocsc()
         Hy = sp.vstack([Hy, self.tie_power_rows()], format="csr")
         Hx = sp.vstack([Hx, sp.csr_array((self.M, Hx.shape[1]))], format="csr")
+        return {"Fx": Fx, "Fy": Fy, "Fu": Fu, "Gx": Gx, "Gy": Gy.tocsr(), "Hx": Hx, "Hy": Hy}
+
+    def descriptor(self) -> DescriptorModel:
+        """The sparse linear model about the operating point, the absolute-angle mode removed."""
+        J = self.jacobians()
+        Fx, Fy, Fu, Gx, Hx, Hy = J["Fx"], J["Fy"], J["Fu"], J["Gx"], J["Hx"], J["Hy"]
+        Gy = J["Gy"].tocsc()
         # the absolute-angle mode: every delta + 1, every washout state −1/(omega_b Tf)
         nx = Fx.shape[0]
         shift = np.zeros(nx)
+        inertia = np.zeros(nx)
         for i, m in enumerate(self.models):
             shift[i * self.nx1:(i + 1) * self.nx1] = m.angle_shift_direction()
-        p = 0  # delta of mg1's first generator
-        w = -shift / shift[p]
-        w[p] = 0.0
-        ep = sp.csr_array(([1.0], ([0], [p])), shape=(1, nx))
-        wcol = sp.csr_array(w[:, None])
-        T = (sp.eye_array(nx, format="csr") + wcol @ ep).tocsr()
-        Ti = (sp.eye_array(nx, format="csr") - wcol @ ep).tocsr()
-        keep = np.array([k for k in range(nx) if k != p])
+            inertia[i * self.nx1 + m.gen_state_index("delta")] = 2.0 * m.H * m.s_ratio
+        p = 0  # delta of mg1's first generator: its coordinate is the one dropped
         names = self.full_state_names()
-        ref = names[p].removeprefix("delta_")
+        keep = np.array([k for k in range(nx) if k != p])
+        if self.reference == "machine":
+            c, ref = np.eye(1, nx, p).ravel(), names[p].removeprefix("delta_")
+        else:
+            c, ref = inertia, "coi"
+        # z = (I − v cᵀ/(cᵀv)) x without its p-th entry (angles against the reference c·x/c·v), and
+        # x = v s + Ti z with Ti = (I − e_p cᵀ/c_p)[:, keep]; since A v = 0 the z dynamics are
+        # (I − v cᵀ/cᵀv)[keep] A Ti. With c = e_p this is sim_plant.linearize's transform; with c the
+        # machines' inertias (centre of inertia, the default) the rank-one row term v cᵀA/(cᵀv) has entries
+        # omega_b·c_j/Σc instead of omega_b, so the 1-norm of A (which sets the cost of expm_multiply) does not
+        # grow with the number of machines. The rank-one term is kept as a factor pair, not multiplied out.
+        cv = float(c @ shift)
+        Ti = (sp.eye_array(nx, format="csr") - sp.csr_array(np.eye(nx, 1, -p)) @ sp.csr_array(c[None, :] / c[p]))
+        Ti = Ti.tocsc()[:, keep].tocsr()
+        for blk, what in ((Fy, "Fy"), (Fu, "Fu")):
+            leak = float(np.max(np.abs((sp.csr_array(c[None, :]) @ blk).toarray()), initial=0.0))
+            if leak > 1e-12 * max(1.0, float(np.max(np.abs(blk.data), initial=0.0))):
+                raise RuntimeError(f"the angle reference row c has a non-zero product with {what} ({leak:.3g}): "
+                                   "the rank-one reduction assumes the angle states depend on x only")
+        row = (sp.csr_array(c[None, :]) @ Fx @ Ti).toarray().ravel() / cv
         state_names = [(f"{s}_rel_{ref}" if (s.startswith("delta_") or s.startswith("xf_pcc")) else s)
                        for k, s in enumerate(names) if k != p]
         zero_mode = float(np.max(np.abs(Fx @ shift - Fy @ spla.splu(Gy).solve(Gx @ shift)), initial=0.0))
         return DescriptorModel(
-            Fx=(T @ Fx @ Ti)[keep][:, keep].tocsr(), Fy=(T @ Fy)[keep].tocsr(), Fu=(T @ Fu)[keep].tocsr(),
-            Gx=(Gx @ Ti)[:, keep].tocsr(), Gy=Gy, Hx=(Hx @ Ti)[:, keep].tocsr(), Hy=Hy,
+            Fx=(Fx[keep] @ Ti).tocsr(), Fy=Fy[keep].tocsr(), Fu=Fu[keep].tocsr(),
+            Gx=(Gx @ Ti).tocsr(), Gy=Gy, Hx=(Hx @ Ti).tocsr(), Hy=Hy,
             state_names=state_names, input_names=self.input_names(), output_names=self.output_names(),
+            low_rank=(shift[keep][:, None], row[:, None]),
             meta={"case": self.base_case.name, "n_microgrids": self.M, "topology": self.spec.topology,
                   "tie_ohm": [self.spec.tie_r_ohm, self.spec.tie_x_ohm], "mgc": self.spec.mgc,
-                  "load_scales": self.scales.tolist(), "reference_machine": ref, "dropped_state": names[p],
+                  "load_scales": self.scales.tolist(), "angle_reference": ref, "dropped_state": names[p],
                   "zero_mode_residual": zero_mode, "ties": self.ties,
                   "tie_p_pu": None if self.pf is None else self.pf.tie_p_pu.tolist()},
         )
 
 
-def build_networked(spec: NetworkSpec) -> tuple[NetworkedMicrogrids, DescriptorModel]:
-    net = NetworkedMicrogrids(spec)
+def build_networked(spec: NetworkSpec, reference: str = "coi") -> tuple[NetworkedMicrogrids, DescriptorModel]:
+    """The networked microgrids and their linear model; `reference`: angles against the centre of inertia
+    ("coi") or against mg1's first machine ("machine", sim_plant.linearize's coordinates at M = 1)."""
+    net = NetworkedMicrogrids(spec, reference)
     net.solve_power_flow()
     net.initialise()
     return net, net.descriptor()
