@@ -53,10 +53,29 @@ def test_networked_power_flow_and_operating_point():
     pcc = np.arange(4) * net.nb + net.pcc_local
     assert np.allclose(np.abs(pf.v[pcc]), 1.0, atol=1e-10)  # one MGC per copy: every PCC at 1 p.u.
     assert abs(np.angle(pf.v[pcc[0]])) < 1e-12
-    assert len(net.ties) == 4 and np.max(np.abs(pf.tie_p_pu)) > 1e-3  # different loads: the ties carry power
+    assert len(net.ties) == 4
+    export = np.zeros(4)  # the schedule: copies 1..3 export +x, -x, +x p.u.
+    for (a, b), p_ab in zip(net.ties, pf.tie_p_pu, strict=True):
+        i, j = a * net.nb + net.tie_bus_local, b * net.nb + net.tie_bus_local
+        export[a] += p_ab
+        export[b] += (pf.v[j] * np.conj(net.y_tie_pu * (pf.v[j] - pf.v[i]))).real
+    x_pu = spec.tie_export_pu
+    assert x_pu > 0 and np.max(np.abs(export[:3] - [x_pu, -x_pu, x_pu])) < 1e-9
+    assert abs(export.sum()) < 1e-2  # the 4th copy takes the rest: minus the tie losses
+    assert np.ptp(pf.p_ratio) > 0.05 and pf.iterations >= 2  # the copies' dispatches differ; Newton did work
     assert d.n == state_count(4) == 4 * 35 - 1
     assert len(d.state_names) == d.n and "omega_G2_mg3" in d.state_names
     assert NetworkSpec(n_microgrids=4, topology="chain").tie_pairs() == [(0, 1), (1, 2), (2, 3)]
+
+
+def test_single_mgc_power_flow():
+    net = NetworkedMicrogrids(NetworkSpec(n_microgrids=3, mgc="single", load_spread=0.2))
+    pf = net.solve_power_flow()
+    net.initialise()
+    f, g = net.residual(*net.stacked())
+    assert np.max(np.abs(f)) < 1e-9 and np.max(np.abs(g)) < 1e-9
+    assert np.ptp(pf.p_ratio) == 0.0 and np.ptp(pf.q_ratio) == 0.0  # dispatch by rating over all copies
+    assert abs(abs(pf.v[net.pcc_local]) - 1.0) < 1e-10 and np.max(np.abs(pf.tie_p_pu)) > 1e-3
 
 
 def test_sparse_jacobians_against_finite_differences():

@@ -2,14 +2,16 @@
 
 Each copy ("mg1" .. "mgM") is the case's microgrid (its buses, lines, loads and generators with AVR and
 governor, its PCC frequency measurement); copy i's loads are the case's scaled by a factor s_i (s_1 = 1, the
-others drawn uniformly from [1 − spread, 1 + spread] with a seed), so the tie lines carry power. Tie lines join
-the tie bus (default: the PCC) of neighbouring copies, as a ring (M ≥ 3) or a chain, with one series impedance
-on that bus's voltage base.
+others drawn uniformly from [1 − spread, 1 + spread] with a seed), so the copies' operating points differ. Tie
+lines join the tie bus (default: the PCC) of neighbouring copies, as a ring (M ≥ 3) or a chain, with one series
+impedance on that bus's voltage base.
 
-Power flow (the steady state of the controllers): every generator of every copy at the same fraction p of its
-rating in P (dispatch by rating over the whole system, which sets the tie-line schedule), frequency 1 p.u.;
-with one MGC per microgrid each copy's PCC voltage is 1 p.u. and its generators share Q by rating within the
-copy (fraction q_i); with one MGC for all, the PCC of mg1 is at 1 p.u. and all generators share Q by rating.
+Power flow (the steady state of the controllers), frequency 1 p.u.: with one MGC per microgrid the tie-line
+schedule is a net export of +x, −x, +x, ... p.u. (``tie_export_pu`` = x, default 0.05 = 50 kW) from copies
+1 .. M − 1 (copy M takes the rest and the tie losses), each copy's PCC voltage is 1 p.u. and its generators
+share P and Q by rating within the copy (fractions p_i, q_i); with one MGC for all, the PCC of mg1 is at 1 p.u.
+and all generators of all copies share P and Q by rating (the ties then carry the imbalances, which accumulate
+along a long chain or ring: with the default ties and spread this has no solution beyond a few tens of copies).
 The angle reference is the PCC of mg1. Newton's method on the bus power mismatches; the Jacobian is sparse
 (complex step on structurally independent column groups, `scipy.optimize._numdiff.approx_derivative` with its
 column grouping) and factorised by SuperLU (`scipy.sparse.linalg.splu`). M = 1 is the case's own power flow.
@@ -59,6 +61,10 @@ class NetworkSpec:
     case: str = "ieee13_microgrid"
     loads: tuple[str, ...] | None = None  # served switchable loads (None: the case's default)
     mgc: str = "per_microgrid"
+    # one MGC per copy: copy i < M exports ±this (alternating sign), system base. 0.05: with 0.1 the Newton
+    # iteration (damped) stalls at a mismatch of 2e-3 p.u. for 286 and 300 copies (converges up to 200; not
+    # understood yet); 0.05 converges at 300 copies in 7 iterations.
+    tie_export_pu: float = 0.05
 
     def check(self) -> None:
         if not isinstance(self.n_microgrids, int) or self.n_microgrids < 1:
@@ -73,6 +79,8 @@ class NetworkSpec:
                 raise CaseError(name, f"must be finite and >= 0 ohm (got {v!r})")
         if self.tie_r_ohm == 0 and self.tie_x_ohm == 0:
             raise CaseError("tie_r_ohm", "the tie impedance must not be zero (r = x = 0 ohm)")
+        if not math.isfinite(self.tie_export_pu):
+            raise CaseError("tie_export_pu", f"must be finite (got {self.tie_export_pu!r})")
         if not (0.0 <= self.load_spread < 1.0):
             raise CaseError("load_spread", f"must be in [0, 1) (got {self.load_spread!r})")
 
@@ -100,7 +108,7 @@ def _scaled_case(case: Case, scale: float, suffix: str) -> Case:
 @dataclass
 class NetworkedPowerFlow:
     v: np.ndarray  # complex bus voltages, copy-major (copy i's buses at i*nb .. (i+1)*nb − 1)
-    p_ratio: float  # P_g / S_g of every generator
+    p_ratio: np.ndarray  # P_g / S_g per copy (all equal with one MGC)
     q_ratio: np.ndarray  # Q_g / S_g per copy (all equal with one MGC)
     tie_p_pu: np.ndarray  # active power sent over each tie (system base), in spec.tie_pairs() order
     iterations: int
@@ -219,17 +227,32 @@ class NetworkedMicrogrids:
         single = self.spec.mgc == "single"
         nq = 1 if single else M
         q_of_gen = np.zeros(gbus.size, dtype=int) if single else np.repeat(np.arange(M), self.ng)
+        p_of_gen = q_of_gen  # one MGC: one P fraction for all; one per copy: each copy balances itself
+        ties = np.array(self.ties, dtype=int).reshape(-1, 2)
+        ta, tb = ties[:, 0] * nb + self.tie_bus_local, ties[:, 1] * nb + self.tie_bus_local
+        yt = self.y_tie_pu
+        n_export = 0 if single else M - 1
+        schedule = self.spec.tie_export_pu * (-1.0) ** np.arange(n_export)
         pcc = np.arange(M) * nb + self.pcc_local
         v_rows = pcc[:1] if single else pcc
         ref = pcc[0]
         vi_free = np.array([i for i in range(NB) if i != ref])
-        nz = 2 * NB - 1 + 1 + nq
+        nz = 2 * NB - 1 + 2 * nq
 
         def unpack(z):
             vr = z[:NB]
             vi = np.zeros(NB, dtype=z.dtype)
             vi[vi_free] = z[NB:2 * NB - 1]
-            return vr, vi, z[2 * NB - 1], z[2 * NB:]
+            return vr, vi, z[2 * NB - 1:2 * NB - 1 + nq], z[2 * NB - 1 + nq:]
+
+        def exports(vr, vi):
+            """Active power sent out of each copy over its ties (real arithmetic: complex-step safe)."""
+            dr, di = vr[ta] - vr[tb], vi[ta] - vi[tb]
+            ir, ii = yt.real * dr - yt.imag * di, yt.imag * dr + yt.real * di
+            out = np.zeros(M, dtype=vr.dtype)
+            np.add.at(out, ties[:, 0], vr[ta] * ir + vi[ta] * ii)
+            np.add.at(out, ties[:, 1], -(vr[tb] * ir + vi[tb] * ii))
+            return out
 
         def mismatch(z):
             vr, vi, p, q = unpack(z)
@@ -244,24 +267,36 @@ class NetworkedMicrogrids:
             lir, lii = pl * lvr + ql * lvi, pl * lvi - ql * lvr
             p_load = inc @ (lvr * lir + lvi * lii)
             q_load = inc @ (lvi * lir - lvr * lii)
-            p_gen = gen_inc @ (s_gen * p)
+            p_gen = gen_inc @ (s_gen * p[p_of_gen])
             q_gen = gen_inc @ (s_gen * q[q_of_gen])
             dv = vr[v_rows] ** 2 + vi[v_rows] ** 2 - 1.0
-            return np.concatenate([p_gen - p_load - (vr * ir + vi * ii), q_gen - q_load - (vi * ir - vr * ii), dv])
+            return np.concatenate([p_gen - p_load - (vr * ir + vi * ii), q_gen - q_load - (vi * ir - vr * ii), dv,
+                                   exports(vr, vi)[:n_export] - schedule])
 
         # sparsity of d mismatch / d z
         S = ((abs(Y) > 0).astype(float) + sp.eye_array(NB)).tocsr()
         S.data[:] = 1.0
         Svi = S[:, vi_free]
-        pcol = sp.csr_array((np.ones(gbus.size), (gbus, np.zeros(gbus.size, dtype=int))), shape=(NB, 1))
+        pcol = sp.csr_array((np.ones(gbus.size), (gbus, p_of_gen)), shape=(NB, nq))
         qcol = sp.csr_array((np.ones(gbus.size), (gbus, q_of_gen)), shape=(NB, nq))
         nv = v_rows.size
         vr_rows = sp.csr_array((np.ones(nv), (np.arange(nv), v_rows)), shape=(nv, NB))
         vi_rows = vr_rows.tocsc()[:, vi_free].tocsr()
+        er, ec = [], []
+        for k, (a, b) in enumerate(ties):
+            for copy in (a, b):
+                if copy < n_export:
+                    er += [copy, copy]
+                    ec += [ta[k], tb[k]]
+        e_rows = sp.csr_array((np.ones(len(er)), (er, ec)), shape=(n_export, NB))
+        e_rows.sum_duplicates()
+        e_rows.data[:] = 1.0
+        e_vi = e_rows.tocsc()[:, vi_free].tocsr()
         zero = lambda r, c: sp.csr_array((r, c))  # noqa: E731
         pattern = sp.block_array([[S, Svi, pcol, zero(NB, nq)],
-                                  [S, Svi, zero(NB, 1), qcol],
-                                  [vr_rows, vi_rows, zero(nv, 1), zero(nv, nq)]], format="csr")
+                                  [S, Svi, zero(NB, nq), qcol],
+                                  [vr_rows, vi_rows, zero(nv, nq), zero(nv, nq)],
+                                  [e_rows, e_vi, zero(n_export, nq), zero(n_export, nq)]], format="csr")
         from scipy.optimize._numdiff import approx_derivative, group_columns
 
         groups = group_columns(pattern)
@@ -269,8 +304,8 @@ class NetworkedMicrogrids:
         iso = [solve_power_flow(c, t) for c, t in zip(self.cases, self.topologies, strict=True)]
         v0 = np.concatenate([r.v for r in iso])
         q0 = np.array([r.q_ratio for r in iso])
-        z = np.concatenate([v0.real, v0.imag[vi_free], [np.mean([r.p_ratio for r in iso])],
-                            [q0.mean()] if single else q0])
+        p0 = np.array([r.p_ratio for r in iso])
+        z = np.concatenate([v0.real, v0.imag[vi_free], [p0.mean()] if single else p0, [q0.mean()] if single else q0])
         assert z.size == nz
         err, it = np.inf, 0
         while it < max_iter:
@@ -280,7 +315,15 @@ class NetworkedMicrogrids:
                 break
             it += 1
             J = approx_derivative(mismatch, z, method="cs", sparsity=(pattern, groups))
-            z = z - spla.splu(sp.csc_array(J)).solve(F)
+            step = spla.splu(sp.csc_array(J)).solve(F)
+            # backtracking on the largest mismatch: the full Newton step from the flat start overshoots on long
+            # rings (measured: 286 copies diverged undamped with a 0.1 p.u. export schedule)
+            for _ in range(12):
+                z_new = z - step
+                if np.all(np.isfinite(z_new)) and np.max(np.abs(mismatch(z_new))) < err:
+                    break
+                step = step / 2
+            z = z_new
             if not np.all(np.isfinite(z)):
                 break
         if not err < tol:
@@ -291,7 +334,8 @@ class NetworkedMicrogrids:
         tie_p = np.array([(v[i] * np.conj(self.y_tie_pu * (v[i] - v[j]))).real
                           for i, j in ((a * nb + self.tie_bus_local, b * nb + self.tie_bus_local)
                                        for a, b in self.ties)])
-        self.pf = NetworkedPowerFlow(v, float(p), np.repeat(q, M) if single else q.copy(), tie_p, it, err)
+        self.pf = NetworkedPowerFlow(v, np.repeat(p, M) if single else p.copy(),
+                                     np.repeat(q, M) if single else q.copy(), tie_p, it, err)
         return self.pf
 
     # --- operating point --------------------------------------------------------------------------
@@ -301,7 +345,7 @@ class NetworkedMicrogrids:
         ops = []
         for i, (m, c, t) in enumerate(zip(self.models, self.cases, self.topologies, strict=True)):
             v = pf.v[i * self.nb:(i + 1) * self.nb]
-            res = PowerFlowResult(c, t, v, m.s_ratio * pf.p_ratio, m.s_ratio * pf.q_ratio[i], pf.p_ratio,
+            res = PowerFlowResult(c, t, v, m.s_ratio * pf.p_ratio[i], m.s_ratio * pf.q_ratio[i], float(pf.p_ratio[i]),
                                   float(pf.q_ratio[i]), pf.iterations, pf.mismatch_pu)
             ops.append(m.initialise(res))
         self.ops = ops
