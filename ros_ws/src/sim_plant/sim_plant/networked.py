@@ -61,9 +61,9 @@ class NetworkSpec:
     case: str = "ieee13_microgrid"
     loads: tuple[str, ...] | None = None  # served switchable loads (None: the case's default)
     mgc: str = "per_microgrid"
-    # one MGC per copy: copy i < M exports ±this (alternating sign), system base. 0.05: with 0.1 the Newton
-    # iteration (damped) stalls at a mismatch of 2e-3 p.u. for 286 and 300 copies (converges up to 200; not
-    # understood yet); 0.05 converges at 300 copies in 7 iterations.
+    # one MGC per copy: copy i < M exports ±this (alternating sign), system base. 0.05: with 0.1 Newton does not
+    # converge for 286 copies (it does up to 200; not understood yet); 0.05 converges at 300 copies in 17
+    # iterations.
     tie_export_pu: float = 0.05
 
     def check(self) -> None:
@@ -316,11 +316,13 @@ class NetworkedMicrogrids:
             it += 1
             J = approx_derivative(mismatch, z, method="cs", sparsity=(pattern, groups))
             step = spla.splu(sp.csc_array(J)).solve(F)
-            # backtracking on the largest mismatch: the full Newton step from the flat start overshoots on long
-            # rings (measured: 286 copies diverged undamped with a 0.1 p.u. export schedule)
+            # a safeguard, not a line search: the step is halved only while it makes the mismatch more than twice
+            # as large (measured: undamped, 286 copies with a 0.1 p.u. export schedule diverged to 1e26; halving
+            # every step that does not decrease the mismatch stalled 143 and 286 copies at 5e-4 p.u.)
+            norm = float(np.linalg.norm(F))
             for _ in range(12):
                 z_new = z - step
-                if np.all(np.isfinite(z_new)) and np.max(np.abs(mismatch(z_new))) < err:
+                if np.all(np.isfinite(z_new)) and np.linalg.norm(mismatch(z_new)) < 2.0 * norm:
                     break
                 step = step / 2
             z = z_new
