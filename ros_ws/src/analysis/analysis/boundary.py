@@ -77,14 +77,13 @@ def make_evaluator(source: dict):
     elif kind == "large":
         from sim_plant.networked import NetworkSpec
 
-        from .large_ncs import networked_ncs
-        from .matrix_free import DENSE_BELOW
+        from .large_ncs import LARGE_DENSE_BELOW, networked_ncs
 
         spec = dict(source["spec"])
         if spec.get("loads") is not None:
             spec["loads"] = tuple(spec["loads"])
         large = networked_ncs(NetworkSpec(**spec), tie_bias_pu=source.get("tie_bias_pu"))
-        ev = large.evaluator(dense_below=int(source.get("dense_below", DENSE_BELOW)))
+        ev = large.evaluator(dense_below=int(source.get("dense_below", LARGE_DENSE_BELOW)))
     else:
         raise ValueError(f"unknown evaluator kind {kind!r} (case, model or large)")
     if len(_EVALUATORS) > 4:

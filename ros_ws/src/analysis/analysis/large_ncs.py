@@ -26,7 +26,13 @@ import scipy.sparse as sp
 from controllers.control_law import control_params_from_case, discrete_state_space
 from sim_plant.networked import DescriptorModel, NetworkedMicrogrids, NetworkSpec, build_networked
 
-from .matrix_free import DENSE_BELOW, DescriptorOperator, MatrixFreeEvaluator
+from .matrix_free import DescriptorOperator, MatrixFreeEvaluator
+
+# Below this many states the dense evaluator is used: on these plants it was faster at every size where both
+# were measured (bench/large.py, (0.43 s, 0.31 s): n = 1014 dense 2.2 s against 53 s matrix-free, n = 1994 7.9 s
+# against 134 s), since ARPACK needs ~1,000-1,700 applications of the map on the clustered spectrum of M
+# similar copies, each ~300 sparse solves. Above it the dense path is not tried (n² memory, n³ time).
+LARGE_DENSE_BELOW = 2100
 
 
 @dataclass
@@ -43,7 +49,7 @@ class LargeNcs:
         """(Ac, Bc, Cc, Dc) of all copies' MGC + LCs at h (block diagonal, sparse)."""
         return _stacked_controller(self._params, self.net.M, h_s)
 
-    def evaluator(self, dense_below: int = DENSE_BELOW, **kw) -> MatrixFreeEvaluator:
+    def evaluator(self, dense_below: int = LARGE_DENSE_BELOW, **kw) -> MatrixFreeEvaluator:
         """ARPACK defaults for these plants: k = 6 in a Krylov space of 80 at tol 1e-10. The M copies put
         clusters of nearly equal eigenvalues at the top of the spectrum; measured at M = 29 (n = 1014),
         (0.2 s, 0.1 s): ncv 30, tol 0 (the matrix_free default) 1734 applications; ncv 80, tol 1e-10: 950,

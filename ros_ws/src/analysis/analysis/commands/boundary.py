@@ -30,7 +30,7 @@ def register(sub) -> None:
                    help="--large: copies 2..M scale their loads by U[1-s, 1+s] (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="--large: seed of the load scales; also the ARPACK start")
     p.add_argument("--dense-below", type=int, default=None,
-                   help="--large: use the dense evaluator below this many states (default 200; 0: always "
+                   help="--large: use the dense evaluator below this many states (default 2100; 0: always "
                         "matrix-free)")
     p.add_argument("--h", default="0.05:0.6:12", help="reporting periods START:STOP:N in s (default %(default)s)")
     p.add_argument("--tau-max", type=float, default=1.0, help="largest delay examined in s (default %(default)s)")
