@@ -62,9 +62,8 @@ class LargeNcs:
 
 # β = this × the copy's governor response Σ S_g/(S_base R_g). With the response itself (factor 1) the MGCs'
 # fast PI (seconds, not the minutes of utility AGC) acting on the tie-flow term destabilises the tie flows:
-# measured on 3 copies (ring, default ties) ρ(0.2 s, 0.1 s) = 1.016 and ρ(0.43 s, 0.31 s) = 1.249, while the
-# isolated microgrid has 0.986 and 0.969. With factor 10 the tie correction is slow and ρ equals the isolated
-# values to 5 digits at those points.
+# measured on 3 copies (ring, default ties) ρ(0.2 s, 0.1 s) = 1.0175 and ρ(0.43 s, 0.31 s) = 1.2502, while the
+# isolated microgrid has 0.98559 and 0.96929. With factor 10 ρ equals the isolated values to 10 digits there.
 TIE_BIAS_FACTOR = 10.0
 
 _CTRL_CACHE: dict = {}
