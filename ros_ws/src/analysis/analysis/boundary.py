@@ -168,6 +168,18 @@ def boundary_at_h(ev, h_s: float, settings: BoundarySettings) -> dict:
             "max_residual": f.max_residual if f.matrix_free else None, "time_s": time.perf_counter() - t0}
 
 
+def describe(source: dict) -> str:
+    """A short name of an evaluator description, for titles (the workers' evaluators stay on the workers)."""
+    kind = source.get("kind")
+    if kind == "large":
+        sp = source.get("spec", {})
+        return (f"{sp.get('n_microgrids')} networked copies of {sp.get('case') or 'ieee13_microgrid'} "
+                f"({sp.get('topology', 'ring')})")
+    if kind == "model":
+        return str(Path(source.get("path", "")).name)
+    return f"{source.get('case') or 'ieee13_microgrid'} ({source.get('controller') or 'exact'} controller)"
+
+
 def _task(source: dict, h_s: float, settings: dict) -> dict:
     return boundary_at_h(make_evaluator(source), h_s, BoundarySettings(**settings))
 
@@ -260,9 +272,9 @@ def trace_boundary(source: dict, h_values, settings: BoundarySettings | None = N
                     if not f.done():
                         f.cancel()
     total = time.perf_counter() - t0
-    ev_info = {}
+    ev_info = {"name": describe(source)}
     if workers is None and scheduler is None:
-        ev_info = {"name": getattr(ev, "name", None), "method": getattr(ev, "method", None),
+        ev_info = {"name": getattr(ev, "name", None) or describe(source), "method": getattr(ev, "method", None),
                    "n": getattr(ev, "n", None)}
     times = {"total": total, "evaluations": int(sum(r["n_evaluations"] for r in rows)),
              "per_h_task_s": [r["time_s"] for r in rows]}
