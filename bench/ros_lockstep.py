@@ -13,7 +13,10 @@ lean executor turn) between two processes, measured in the same run, halved = on
 of sequential hops of a lockstep round (HOPS_PER_ROUND). That much of a round is transport, whatever the
 nodes do.
 
-    python bench/ros_lockstep.py [--scenario restoration] [--no-record] [--no-auth] [--keep DIR] [--pings 2000]
+    python bench/ros_lockstep.py [--scenario restoration] [--plant balanced|three_phase] [--no-record] [--no-auth]
+                                 [--keep DIR] [--pings 2000]
+
+--plant three_phase runs the unbalanced three-phase plant (issue 12) in the graph and in the offline baseline.
 """
 
 from __future__ import annotations
@@ -167,6 +170,8 @@ def load() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="restoration")
+    ap.add_argument("--plant", choices=("balanced", "three_phase"), default=None,
+                    help="plant model (default: the scenario's)")
     ap.add_argument("--no-record", action="store_true", help="run without the recorder process")
     ap.add_argument("--no-auth", action="store_true", help="message authentication off")
     ap.add_argument("--keep", default=None, help="keep the run directory here")
@@ -179,10 +184,14 @@ def main(argv=None) -> int:
     from analysis.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
+    if args.plant:
+        from dataclasses import replace
+
+        sc = replace(sc, plant_model=args.plant, raw={**sc.raw, "plant_model": args.plant})
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mgncs-bench-ros-"))
     record, auth = not args.no_record, not args.no_auth
     try:
-        print(f"[ros_lockstep] {sc.name}: {sc.duration_s:g} s, h = {sc.phases[0].h_s} s, "
+        print(f"[ros_lockstep] {sc.name} ({sc.plant_model} plant): {sc.duration_s:g} s, h = {sc.phases[0].h_s} s, "
               f"{'with' if record else 'no'} recorder, authentication {'on' if auth else 'OFF'}; {os.cpu_count()} "
               f"CPUs, {load()} before the run", flush=True)
         try:

@@ -25,7 +25,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq
+
+from .region import _root
 
 __all__ = ["BoundarySettings", "make_evaluator", "boundary_at_h", "trace_boundary", "write_boundary_outputs"]
 
@@ -126,15 +127,6 @@ class _Rho:
             r = float(self.ev.rho(self.h, tau))
         self.known[tau] = r - 1.0
         return r - 1.0
-
-
-def _root(f, a: float, b: float, tol: float) -> float:
-    fa, fb = f(a), f(b)
-    if fa == 0.0:
-        return a
-    if fb == 0.0:
-        return b
-    return float(brentq(f, a, b, xtol=tol, rtol=4 * np.finfo(float).eps))
 
 
 def boundary_at_h(ev, h_s: float, settings: BoundarySettings) -> dict:
