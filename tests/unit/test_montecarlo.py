@@ -222,8 +222,11 @@ def test_ctrl_c_closes_the_local_cluster(tmp_path):
     on stderr, and no worker process left."""
     cmd = [sys.executable, "-m", "analysis.cli", "montecarlo", "restoration", "--runs", "40", "--duration", "20",
            "--workers", "2", "--no-rho2", "--out", str(tmp_path / "o")]
+    # SIGINT at its default in the child, as at a terminal: a test run started in the background of a
+    # non-interactive shell has it ignored, and the child would inherit that
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = p.stderr.readline()  # the first progress line: the cluster is up and runs are going
         assert line.startswith("montecarlo: "), line

@@ -161,7 +161,13 @@ def describe_exit(rc: int | None) -> str:
 
 
 def _pdeathsig():
-    """Child side of Popen: die with the launcher even if it is SIGKILLed (Linux prctl)."""
+    """Child side of Popen: die with the launcher even if it is SIGKILLed (Linux prctl); and take SIGINT and
+    SIGTERM at their defaults, unblocked: the launcher stops its nodes with them, and a launcher started in the
+    background of a non-interactive shell (`mgncs run ... &`, nohup) has SIGINT ignored, which its children
+    would inherit."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

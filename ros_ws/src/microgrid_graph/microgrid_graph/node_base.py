@@ -9,7 +9,6 @@ import math
 import os
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import NoReturn
@@ -178,24 +177,31 @@ def _save_on_stop(obj) -> None:
 
 
 def end_process(code: int, node=None) -> NoReturn:
-    """End a node's process once its work is saved and its last lines are printed: its ROS node (the DDS
-    endpoints) is destroyed, the DDS participant is not torn down.
+    """End a node's process once its work is saved and its last lines are printed: its DDS endpoints are
+    destroyed, the node handle and the DDS participant are not torn down.
 
-    Why: Fast DDS's teardown of a finished node sometimes hangs (a node that needed SIGKILL after SIGINT, in
-    CI) or crashes (SIGSEGV in the recorder after its file was closed: 1 in 15 kill tests on a loaded 2-core
-    VM); rmw_fastrtps issue 761 reports the same crashes and the same workaround. Destroying the endpoints
-    first lets the other participants unmatch them at once (a reliable writer elsewhere stops waiting for
-    this reader's acknowledgements); a hang there still ends the process after 2 s. The kernel closes the
-    sockets, and the launcher removes the shared-memory segments left behind with Fast DDS's own
-    `fastdds shm clean` (launcher.clean_dds_shared_memory)."""
+    Why: Fast DDS's teardown of a finished node sometimes hangs or crashes (SIGSEGV in the recorder after its
+    file was closed: 1 in 15 kill tests on a loaded 2-core VM); rmw_fastrtps issue 761 reports the same
+    crashes and the same workaround. The hang seen in CI was in rcl's node finalisation
+    (``Node.destroy_node`` -> ``destroy_when_not_in_use``) after the endpoints were gone, inside native code
+    that holds the GIL, so no Python timer could end the process. Destroying the endpoints lets the other
+    participants unmatch them at once (a reliable writer elsewhere stops waiting for this reader's
+    acknowledgements); the node handle is left to the exit. faulthandler's watchdog runs without the GIL: if
+    even that hangs, the stacks go to the node's log and the process exits with status 1 after 5 s. The
+    kernel closes the sockets, and the launcher removes the shared-memory segments left behind with Fast DDS's
+    own `fastdds shm clean` (launcher.clean_dds_shared_memory)."""
     sys.stdout.flush()
     sys.stderr.flush()
     if node is not None:
-        threading.Timer(2.0, os._exit, args=(code,)).start()
-        try:
-            node.destroy_node()
-        except Exception:  # noqa: BLE001 - the process ends either way
-            pass
+        faulthandler.dump_traceback_later(5.0, exit=True)
+        for items, destroy in ((node.publishers, node.destroy_publisher),
+                               (node.subscriptions, node.destroy_subscription),
+                               (node.clients, node.destroy_client), (node.services, node.destroy_service)):
+            for item in list(items):
+                try:
+                    destroy(item)
+                except Exception:  # noqa: BLE001 - the process ends either way
+                    pass
     os._exit(code)
 
 
