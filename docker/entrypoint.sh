@@ -3,5 +3,5 @@
 set -euo pipefail
 # shellcheck disable=SC1091
 source /opt/mgncs/scripts/env.sh
-mkdir -p "${ROS_LOG_DIR}" "${ROS_HOME}"
+for d in "${ROS_LOG_DIR:-}" "${ROS_HOME:-}"; do [[ -z "$d" ]] || mkdir -p "$d"; done
 exec "$@"

@@ -16,6 +16,7 @@
 #   MGNCS_WITH_ANDES=0        skip the optional ANDES extra (tests marked `andes` then lack it)
 #   MGNCS_SETUP_VERBOSE=1     stream tool output instead of logging it to build/setup/*.log
 #   MGNCS_SETUP_TEST_TOOLS=1  also the system tools only the tests need (chromium); scripts/test.sh sets it
+#   MGNCS_SETUP_SKIP_PACKAGES=1  stop before step 6 (the node image installs its sources in a later layer)
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -219,6 +220,10 @@ print("microgrid_interfaces OK")' || die "the installed microgrid_interfaces doe
 fi
 
 # ---------------------------------------------------------------------------------------------
+if [[ "${MGNCS_SETUP_SKIP_PACKAGES:-0}" == 1 ]]; then
+  say "done in $((SECONDS - T0)) s without the project packages (MGNCS_SETUP_SKIP_PACKAGES=1)"
+  exit 0
+fi
 step "6/6 project packages (editable: ${PYPKGS[*]})"
 pkg_files=()
 for p in "${PYPKGS[@]}"; do

@@ -21,6 +21,26 @@ rm -rf "$ROS_LOG_DIR"; mkdir -p "$ROS_LOG_DIR"
 export MGNCS_ROS_DOMAIN_BASE=$(( ($$ + RANDOM) % 101 ))
 export MPLBACKEND=Agg   # no display on CI
 
+# The whole suite includes the container tests (tests/ros/test_graph_containers.py): as root, start a
+# Docker engine if none runs and build the node image now, in the background at the lowest CPU priority,
+# so that the minutes of a cold build overlap the unit tests (which run first); the test then waits for it.
+engine_started=0
+if (($# == 0)) && [[ $(id -u) -eq 0 ]]; then
+  if ! DOCKER_HOST="$(scripts/docker-engine.sh host)" docker version >/dev/null 2>&1; then engine_started=1; fi
+  if DOCKER_HOST="$(scripts/docker-engine.sh start)"; then
+    export DOCKER_HOST
+    mkdir -p build/docker
+    echo "[test] == building the node image in the background (log: build/docker/prebuild.log)"
+    nice -n 19 mgncs image >build/docker/prebuild.log 2>&1 &
+    prebuild=$!
+  fi
+fi
+finish() {
+  if [[ -n "${prebuild:-}" ]]; then kill "$prebuild" 2>/dev/null || true; fi
+  if ((engine_started)); then scripts/docker-engine.sh stop; fi
+}
+trap finish EXIT
+
 # Lint and tests both run, so one report shows every problem; either failing fails the run.
 echo "[test] == ruff check"
 set +e

@@ -227,6 +227,12 @@ class NetnsHosts:
             _ip("netns", "del", ns, check=False)
         self.created.clear()
 
+    def describe(self) -> dict:
+        """What run.json says of the hosts (read by ``mgncs impair``)."""
+        return {**self.plan.to_dict(), "placement": "namespaces",
+                "namespaces": {h: self.ns(h) for h in self.plan.hosts}, "bridge_namespace": self.bridge_ns,
+                "bridge_ports": {h: bridge_port(self.plan.hosts, h) for h in self.plan.hosts}}
+
     def wrap(self, node: str, argv: list[str]) -> list[str]:
         """The command line that runs ``argv`` on the node's host (``ip netns exec`` execs it: the pid
         the launcher watches is the node's)."""

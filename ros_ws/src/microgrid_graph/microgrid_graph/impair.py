@@ -141,8 +141,6 @@ def build_spec(run_dir: str | Path, host: str, rate: str | None = None, loss: fl
                flood_mbit: float | None = None, partition: bool = False, for_s: float | None = None,
                at_s: float | None = None, queue_s: float = DEFAULT_QUEUE_S) -> Spec:
     """Check the options against the running run; raises ImpairError naming the option and the value."""
-    from .hosts import bridge_port
-
     rate_bps = None if rate is None else parse_rate(rate)
     if loss is not None and not (math.isfinite(loss) and 0.0 <= loss <= 1.0):
         raise ImpairError(f"--loss {loss:g}: must be a probability in [0, 1]")
@@ -176,14 +174,17 @@ def build_spec(run_dir: str | Path, host: str, rate: str | None = None, loss: fl
     others = sorted((h for h in hosts["hosts"] if h != host), key=lambda h: ipaddress.ip_address(hosts["hosts"][h]))
     partner = others[0] if others else ""
     ns = hosts["namespaces"]
-    bridge_ns = re.sub(r"-[^-]+$", "-br", ns[host])
+    bridge_ns, ports = hosts.get("bridge_namespace"), hosts.get("bridge_ports") or {}
+    if not bridge_ns or host not in ports:
+        raise ImpairError(f"--host {host}: the bridge side of its link is not known on this machine (a run in "
+                          "containers on an engine of another machine or network namespace)")
     from .hosts import HostPlan
 
     plan = HostPlan(dict(hosts["hosts"]), dict(hosts["nodes"]), hosts["subnet"], hosts["source"])
     return Spec(id=0, host=host, rate_bps=rate_bps, loss=loss, flood_mbit=flood_mbit, partition=partition, for_s=for_s,
                 at_s=at_s, queue_s=queue_s, run_dir=str(run.resolve()), launcher_pid=int(info["launcher_pid"]),
                 domain_id=int(info["domain_id"]), ns=ns[host], bridge_ns=bridge_ns,
-                bridge_port=bridge_port(plan.hosts, host), address=hosts["hosts"][host], partner_host=partner,
+                bridge_port=ports[host], address=hosts["hosts"][host], partner_host=partner,
                 partner_ns=ns.get(partner, ""), partner_address=hosts["hosts"].get(partner, ""),
                 subnet=hosts["subnet"], peers=plan.peers, recorded="recorder" in info.get("nodes", {}))
 

@@ -41,6 +41,9 @@ from pathlib import Path
 
 from . import domain as domains
 from .auth import KeyFileError, create_key_file, load_key_file
+from .containers import DEFAULT_SUBNET as CONTAINER_SUBNET
+from .containers import ContainerHosts, sources_root
+from .containers import remove_stale as remove_stale_containers
 from .contract import CONTRACT_FILE, CONTRACT_VERSION, build_contract, write_contract
 from .hosts import HostsError, NetnsHosts, load_hosts_file, per_node, remove_stale
 from .names import LINK, MGC, PCC_REPORTER, PLANT, lc_name, recorded_topics
@@ -220,7 +223,7 @@ class GraphRun:
                  key_file: Path | None = None, overwrite: bool = True, summarise=None, log=print,
                  respawn: dict[str, float] | None = None, hosts: str | None = None,
                  external: list[str] | None = None, join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S,
-                 live_view: tuple[str, int] | None = None):
+                 live_view: tuple[str, int] | None = None, containers: str | None = None):
         if clock not in CLOCK_MODES:
             raise LaunchError(f"--clock must be one of {', '.join(CLOCK_MODES)} (got {clock!r})")
         if rate is not None and not (math.isfinite(rate) and rate > 0):
@@ -252,7 +255,11 @@ class GraphRun:
         if not (math.isfinite(join_timeout_s) and join_timeout_s > 0):
             raise LaunchError(f"--join-timeout-s must be a positive number of seconds (got {join_timeout_s})")
         self.join_timeout_s = float(join_timeout_s)
-        self.live_view = None if live_view is None else self._check_live_view(live_view, hosts)
+        if containers is not None and respawn:
+            raise LaunchError("--respawn with --containers: not supported (a restarted node would need a new "
+                              "container under the same name); respawn nodes run as processes or on --hosts")
+        self.containers = containers  # None, or the image to run every host in (one container per host)
+        self.live_view = None if live_view is None else self._check_live_view(live_view, hosts or containers)
         self.gaps: list[dict] = []
         self.base, self.scenario_raw = base, scenario_raw
         self.name = base.scenario.name
@@ -271,7 +278,7 @@ class GraphRun:
                 raise LaunchError(f"--key-file: {exc}") from None
         self.overwrite, self.summarise = overwrite, summarise
         self.hosts_arg = hosts  # None: one host; "per-node"; or a hosts file (microgrid_graph.hosts)
-        self.netns: NetnsHosts | None = None
+        self.placement: NetnsHosts | ContainerHosts | None = None  # where the hosts are (--hosts, --containers)
         self.log = log
         self.timeouts = timeouts or {}
         self.domain_id = domain_id
@@ -286,8 +293,8 @@ class GraphRun:
         from .live_channels import LiveViewError, check_free, check_port
 
         if hosts is not None:
-            raise LaunchError("--foxglove with --hosts: not supported (the live view would listen inside a "
-                              "network namespace); run the live view on one host")
+            raise LaunchError("--foxglove with --hosts or --containers: not supported (the live view would listen "
+                              "inside a network namespace); run the live view on one host")
         host, port = live_view
         try:
             port = check_port(port)
@@ -405,18 +412,55 @@ class GraphRun:
                      f"-p contract:={contract})" if MGC in self.external else "")
         return [x for x in lines if x]
 
+    def _place(self, plan: list[NodeProc], env: dict) -> tuple[dict, str]:
+        """Put the nodes on their hosts (namespaces or containers); the environment and a description."""
+        names = [n.name for n in plan]
+        try:
+            if self.hosts_arg is None or self.hosts_arg == "per-node":
+                hp = per_node(names, CONTAINER_SUBNET) if self.containers is not None else per_node(names)
+            else:
+                hp = load_hosts_file(self.hosts_arg, names)
+            if self.containers is not None:
+                remove_stale_containers(self.log)
+                self.placement = ContainerHosts(hp, self.containers, self.out).up(sources_root())
+            else:
+                remove_stale(self.log)
+                self.placement = NetnsHosts(hp).up()
+        except HostsError as exc:
+            raise LaunchError(str(exc)) from None
+        hp = self.placement.plan  # containers: a per-node plan may have moved to a free subnet
+        env = {**env, **hp.dds_env()}
+        for np_ in plan:
+            if isinstance(self.placement, ContainerHosts):
+                node_env = {**env, **self._rt_env(np_.name)}
+                np_.argv = self.placement.wrap(np_.name, np_.argv, node_env, realtime=bool(self._rt_env(np_.name)))
+            else:
+                np_.argv = self.placement.wrap(np_.name, np_.argv)
+        where = f"containers of {self.containers}" if self.containers is not None else "network hosts"
+        return env, f"{len(hp.hosts)} {where} ({hp.source}), UDP, unicast discovery"
+
+    def _rt_env(self, name: str) -> dict[str, str]:
+        """Realtime: SCHED_FIFO for the report path (every participant but the plant; see protocol)."""
+        if self.clock == "realtime" and self.rt_priority > 0 and name not in (PLANT, RECORDER, LIVE_VIEW):
+            return {RT_PRIORITY_ENV: str(self.rt_priority)}
+        return {}
+
     def _start(self, np_: NodeProc, env: dict, append: bool = False) -> None:
         np_.log_path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(np_.log_path, "ab" if append else "wb")
         try:
-            if self.clock == "realtime" and self.rt_priority > 0 and np_.name not in (PLANT, RECORDER, LIVE_VIEW):
-                env = {**env, RT_PRIORITY_ENV: str(self.rt_priority)}  # the report path: see protocol
+            env = {**env, **self._rt_env(np_.name)}
             np_.proc = subprocess.Popen(np_.argv, env=env, stdin=subprocess.DEVNULL, stdout=fh,
                                         stderr=subprocess.STDOUT, preexec_fn=_pdeathsig, cwd=str(self.out))
         finally:
             fh.close()
         np_.started_wall = time.time()
         self.nodes[np_.name] = np_
+        if isinstance(self.placement, ContainerHosts):
+            try:
+                self.placement.started(np_.name, np_.proc)
+            except HostsError as exc:
+                raise LaunchError(str(exc)) from None
         self.log(f"  started {np_.name:<13} pid {np_.pid}")
 
     def _write_run_json(self, outcome: RunOutcome | None = None) -> None:
@@ -424,8 +468,7 @@ class GraphRun:
             "scenario": self.name, "clock": self.clock, "rate": self.rate, "max_rate": self.max_rate,
             "domain_id": self.domain_id,
             "isolation": self.isolation, "authentication": self.auth, "out_dir": str(self.out),
-            "hosts": None if self.netns is None else {**self.netns.plan.to_dict(), "namespaces": {
-                h: self.netns.ns(h) for h in self.netns.plan.hosts}},
+            "hosts": None if self.placement is None else self.placement.describe(),
             "launcher_pid": os.getpid(), "contract": CONTRACT_VERSION, "external": self.external,
             "started_unix_s": time.time() - (time.monotonic() - self.t0),
             "nodes": {n.name: {"pid": n.pid, "argv": n.argv, "log": str(n.log_path), "exit_status": n.rc,
@@ -518,18 +561,8 @@ class GraphRun:
         env = self._env()
         plan = self._plan(cfg)
         iso = "localhost discovery" if self.isolation else "no isolation"
-        if self.hosts_arg is not None:
-            names = [n.name for n in plan]
-            try:
-                hp = per_node(names) if self.hosts_arg == "per-node" else load_hosts_file(self.hosts_arg, names)
-                remove_stale(self.log)
-                self.netns = NetnsHosts(hp).up()
-            except HostsError as exc:
-                raise LaunchError(str(exc)) from None
-            env = {**env, **hp.dds_env()}
-            for np_ in plan:
-                np_.argv = self.netns.wrap(np_.name, np_.argv)
-            iso = f"{len(hp.hosts)} network hosts ({hp.source}), UDP, unicast discovery"
+        if self.hosts_arg is not None or self.containers is not None:
+            env, iso = self._place(plan, env)
         auth = "authenticated" if cfg.auth.enabled else "AUTHENTICATION OFF"
         pace = f" x{self.rate:g}" if self.clock == "realtime" else \
             f" (at most x{self.max_rate:g})" if self.max_rate is not None else ""
@@ -567,11 +600,11 @@ class GraphRun:
             self._stop(list(self.nodes))
         finally:
             self._stop(list(self.nodes))
-            if self.netns is not None:
+            if self.placement is not None:
                 from .impair import stop_keepers
 
                 stop_keepers(self.out, self.log)  # `mgncs impair`: revert and log before the hosts go
-                self.netns.down()
+                self.placement.down()
             clean_dds_shared_memory()
         for n in self.nodes.values():
             how = describe_exit(n.rc)

@@ -68,6 +68,10 @@ def register(sub) -> None:
                    help="run the nodes on separate network hosts: per-node (every node its own Linux network "
                    "namespace on a private bridge; needs root) or a hosts file (node -> host, host -> address; "
                    "docs/ros_graph.md). DDS then runs over UDP with unicast discovery")
+    p.add_argument("--containers", nargs="?", const="mgncs/node:latest", default=None, metavar="IMAGE",
+                   help="run every host in a container of IMAGE (default mgncs/node:latest, built by `make image` "
+                   "from these sources): one per node, or one per host of --hosts FILE, on a private bridge "
+                   "network; needs root and a Docker engine (scripts/docker-engine.sh start)")
     p.add_argument("--external", action="append", default=None, metavar="NODE[,NODE...]",
                    help="do not start NODE (mgc, lc_G1, ..., pcc_reporter, cyber_link): an external implementation "
                    "takes its place and joins the run (docs/participant_contract.md); repeatable or comma list")
@@ -110,6 +114,10 @@ def register(sub) -> None:
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a free one, locked)")
     p.add_argument("--no-isolation", action="store_true", help="do not restrict discovery to localhost")
     p.set_defaults(func=cmd_check_participant)
+
+    p = sub.add_parser("image", help="build the node image for --containers (offline: a debootstrap base, a "
+                       "wheelhouse, docker build without network), cached by content: a second build takes seconds")
+    p.set_defaults(func=cmd_image)
 
     p = sub.add_parser("keygen", help="create an authentication key file (64 hex digits, mode 0600) for --key-file: "
                        "the same key on every host of a deployment")
@@ -185,7 +193,7 @@ def cmd_run(args) -> int:
                        auth=not args.no_auth, key_file=args.key_file, overwrite=not args.no_overwrite,
                        summarise=partial(summarise_run, plots=not args.no_plot), respawn=respawn, hosts=args.hosts,
                        external=parse_external(args.external), join_timeout_s=join, timeouts=timeouts,
-                       live_view=foxglove_target(args), **sched)
+                       live_view=foxglove_target(args), containers=args.containers, **sched)
         if args.prepare_only:
             _print_plan(run.prepare(), args)
             for line in run.external_instructions():
@@ -219,6 +227,22 @@ def cmd_check_participant(args) -> int:
     except CheckError as exc:
         raise UserError(str(exc)) from None
     return 0 if res.passed else 1
+
+
+def cmd_image(args) -> int:
+    from microgrid_graph.containers import ContainerError, build_image, sources_root
+
+    from ..cli import UserError
+
+    root = sources_root()
+    if root is None:
+        raise UserError("mgncs image: needs the checkout's docker/ and sources (an editable install of mgncs)")
+    try:
+        tag = build_image(root, log=lambda m: print(m, flush=True))
+    except ContainerError as exc:
+        raise UserError(str(exc)) from None
+    print(tag)
+    return 0
 
 
 def cmd_keygen(args) -> int:
