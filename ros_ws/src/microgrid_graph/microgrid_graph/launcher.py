@@ -525,7 +525,7 @@ class GraphRun:
     # --- without starting anything (containers) ----------------------------------------------------
     def prepare(self) -> list[NodeProc]:
         """Write run_config.json and scenario.json, return the node command lines (for nodes started
-        elsewhere, e.g. one container each: docker/docker-compose.yml)."""
+        elsewhere, e.g. on the machines of a hosts file)."""
         prepare_run_dir(self.out, self.overwrite, self.log)
         return self._plan(self._write_inputs())
 

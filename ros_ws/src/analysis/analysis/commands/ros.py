@@ -94,7 +94,7 @@ def register(sub) -> None:
                    "per run in OUT/run.key")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--prepare-only", action="store_true", help="write run_config.json into --out and print the "
-                   "node command lines, start nothing (nodes started elsewhere, e.g. docker/docker-compose.yml)")
+                   "node command lines, start nothing (nodes started elsewhere, e.g. on the machines of a hosts file)")
     g.add_argument("--summarise", action="store_true", help="start nothing: write summary.json and plots for "
                    "--out, a run directory whose nodes ran elsewhere")
     p.set_defaults(func=cmd_run)
