@@ -28,8 +28,12 @@ case "${1:-}" in
     if answers "$PRIVATE"; then echo "$PRIVATE"; exit 0; fi
     if ! command -v dockerd >/dev/null; then
       [[ $(id -u) == 0 ]] || { echo "docker-engine: dockerd is missing and installing docker.io needs root" >&2; exit 1; }
-      DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker.io >"$ROOT/build/docker-install.log" 2>&1 \
-        || { tail -20 "$ROOT/build/docker-install.log" >&2; exit 1; }
+      mkdir -p "$ROOT/build"
+      log="$ROOT/build/docker-install.log"
+      # a fresh machine may have no package lists yet: update once if the first attempt fails
+      DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker.io >"$log" 2>&1 \
+        || { apt-get update -q >>"$log" 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker.io >>"$log" 2>&1; } \
+        || { tail -20 "$log" >&2; exit 1; }
     fi
     [[ $(id -u) == 0 ]] || { echo "docker-engine: starting dockerd needs root" >&2; exit 1; }
     mkdir -p "$DIR/root" "$DIR/exec"

@@ -195,8 +195,12 @@ def _build_base(tag: str, mirror: str, log) -> None:
     if os.geteuid() != 0:
         raise ContainerError("mgncs image: building the base image (debootstrap) needs root")
     if shutil.which("debootstrap") is None:
-        res = subprocess.run(["apt-get", "install", "-y", "-q", "debootstrap"], capture_output=True, text=True,
-                             env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        install = ["apt-get", "install", "-y", "-q", "debootstrap"]
+        res = subprocess.run(install, capture_output=True, text=True, env=env)
+        if res.returncode != 0:  # a fresh machine may have no package lists yet
+            subprocess.run(["apt-get", "update", "-q"], capture_output=True, env=env)
+            res = subprocess.run(install, capture_output=True, text=True, env=env)
         if res.returncode != 0:
             raise ContainerError(f"mgncs image: apt-get install debootstrap failed: {res.stderr.strip()[-300:]}")
     t0 = time.monotonic()
