@@ -162,9 +162,7 @@ class Simulator:
             r = m.g(s.x, y)
             if np.max(np.abs(r)) < 1e-10:
                 break
-            gy = complex_step_jacobian(lambda yy: m.g(s.x if yy.ndim == 1 else
-                                                      np.repeat(s.x[:, None], yy.shape[1], 1), yy), y)
-            y = y - np.linalg.solve(gy, r)
+            y = y - self._network_newton_step(s.x, y, r)
             if not np.all(np.isfinite(y)):
                 break
         else:
@@ -172,6 +170,33 @@ class Simulator:
         if not np.max(np.abs(r)) < 1e-8:
             self._diverged(s.t_s, y, np.abs(r), "failed to solve the network")
         s.y = y
+
+    # --- linear algebra (dense LAPACK here; sim_plant.networked_sim overrides these with sparse LU) -------
+    def _network_newton_step(self, x: np.ndarray, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        m = self.model
+        gy = complex_step_jacobian(lambda yy: m.g(x if yy.ndim == 1 else np.repeat(x[:, None], yy.shape[1], 1), yy),
+                                   y)
+        return np.linalg.solve(gy, r)
+
+    def _jacobian(self, z0: np.ndarray, u: np.ndarray):
+        """d(f, g)/d(x, y) at z0."""
+        m, nx = self.model, self.model.nx
+        return complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z0)
+
+    def _factor(self, jac, hh: float):
+        """LU factors of the Newton matrix [I - hh Jx; Jy-rows] of the trapezoidal step."""
+        M = jac.copy()
+        M[:self.model.nx] *= -hh
+        M[self._diag_x] += 1.0
+        return dgetrf(M, overwrite_a=True)[:2]  # LAPACK: no wrapper overhead
+
+    def _solve(self, lu, r: np.ndarray) -> np.ndarray:
+        # LAPACK directly: scipy's lu_solve wrapper costs more than the solve at this size
+        return dgetrs(lu[0], lu[1], r)[0]
+
+    def _f_along(self, jac, dz: np.ndarray) -> np.ndarray:
+        """df = d f/dz · dz (the x rows of the Jacobian)."""
+        return jac[:self.model.nx] @ dz
 
     def _step_to(self, t_next: float, u: np.ndarray) -> None:
         h = t_next - self.state.t_s
@@ -233,8 +258,7 @@ class Simulator:
             # the Newton matrix of a step size is built from it and factorised (cheap next to a
             # Jacobian); input changes at random instants make every short step a new size.
             if attempt == 1 or self._jac is None or self._jac[1] != held_key:
-                self._jac = (complex_step_jacobian(lambda zz: np.concatenate(m.fg(zz[:nx], zz[nx:], u)), z0),
-                             held_key)
+                self._jac = (self._jacobian(z0, u), held_key)
                 self._lu.clear()
                 self._lu_last = None
                 self._rate = None
@@ -252,12 +276,9 @@ class Simulator:
             if lu is None:
                 if len(self._lu) > 16:
                     self._lu.clear()
-                M = self._jac[0].copy()
-                M[:nx] *= -hh
-                M[self._diag_x] += 1.0
-                lu = self._lu[h] = dgetrf(M, overwrite_a=True)[:2]  # LAPACK: no wrapper overhead
+                lu = self._lu[h] = self._factor(self._jac[0], hh)
                 self._lu_last = (h, lu)
-            zz = z0 + dgetrs(lu[0], lu[1], rhs)[0]
+            zz = z0 + self._solve(lu, rhs)
             rate = self._rate if attempt == 0 else None
             r_last = None
             for it in range(10):
@@ -271,15 +292,14 @@ class Simulator:
                     rate = r_max / r_last if rate is None or it == 1 else max(rate, r_max / r_last)
                     self._rate = rate
                 r_last = r_max
-                # LAPACK directly: scipy's lu_solve wrapper costs more than the solve at this size
-                dz, _ = dgetrs(lu[0], lu[1], r)
+                dz = self._solve(lu, r)
                 zz -= dz
                 self.stats.newton_iterations += 1
                 if rate is not None and rate < 0.1 and rate * r_max < RATE_SAFETY * self.tol:
                     # The chord iteration contracts by ``rate`` per step: the residual after this
                     # correction is below the tolerance (the rate test of DASSL-type solvers), so
                     # accept without evaluating it, with f moved along the Jacobian.
-                    return self._converged(zz, f - self._jac[0][:nx] @ dz, h, key, speed, phi_next, it)
+                    return self._converged(zz, f - self._f_along(self._jac[0], dz), h, key, speed, phi_next, it)
         self._rate = None
         return False
 
