@@ -73,6 +73,9 @@ class Scenario:
     lc_timeout_s: float = math.inf          # LC fallback when commands stop for this long
     envelope: Envelope = Envelope()         # the LCs' physical limits (clamps)
     plant_model: str = "balanced"           # "balanced" or "three_phase" (controllers.closed_loop.PLANT_MODELS)
+    # networked microgrids: this many copies of the case joined by tie lines, each with its MGC and LCs
+    # (analysis.networked_hybrid); 1: the case's single microgrid
+    microgrids: int = 1
     source: str = ""
     raw: dict = field(default_factory=dict, compare=False)
 
@@ -166,7 +169,7 @@ def parse_leg(path: str, data: Any, duration_s: float | None = None) -> LegConfi
 def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
     top = _mapping("scenario", data, {"name", "description", "case", "loads", "duration_s", "dt_s",
                                       "record_interval_s", "seed", "cyber", "events", "perturbations", "mgc",
-                                      "lc", "plant_model"})
+                                      "lc", "plant_model", "microgrids"})
     for key in ("name", "duration_s", "cyber"):
         if key not in top:
             raise ScenarioError(key, "missing required field")
@@ -238,6 +241,13 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
     plant_model = top.get("plant_model", "balanced")
     if plant_model not in PLANT_MODELS:
         raise ScenarioError("plant_model", f"unknown plant model {plant_model!r} (known: {', '.join(PLANT_MODELS)})")
+    microgrids = top.get("microgrids", 1)
+    if isinstance(microgrids, bool) or not isinstance(microgrids, int) or microgrids < 1:
+        raise ScenarioError("microgrids", f"expected an integer >= 1 (the number of networked microgrids), got "
+                            f"{microgrids!r}")
+    if microgrids > 1 and plant_model != "balanced":
+        raise ScenarioError("microgrids", f"networked microgrids ({microgrids}) are built from the balanced plant "
+                            f"model only (plant_model is {plant_model!r})")
     loads = top.get("loads")
     if loads is not None and (not isinstance(loads, list) or not all(isinstance(x, str | int) for x in loads)):
         raise ScenarioError("loads", f"expected a list of switchable load names, got {loads!r}")
@@ -252,7 +262,7 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
         mgc_pi=mgc_pi,
         lc_timeout_s=_num("lc.command_timeout_s", lc.get("command_timeout_s", math.inf), positive=True)
         if "command_timeout_s" in lc else math.inf,
-        envelope=envelope, plant_model=plant_model,
+        envelope=envelope, plant_model=plant_model, microgrids=microgrids,
         source=source, raw=data,
     )
 

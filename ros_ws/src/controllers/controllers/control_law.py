@@ -158,6 +158,26 @@ class MicrogridController:
         return delta_f, delta_v
 
 
+class TieBiasController(MicrogridController):
+    """The MGC of one microgrid among networked ones: its frequency PI acts on the area control error in
+    frequency units, f_pcc + (P_tie − P_tie,sched) / β (multi-area AGC's ACE = ΔP_tie + β Δf divided by β), so
+    that M microgrids sharing one frequency have one equilibrium (the schedule) instead of a line of them.
+    P_tie: the active power the microgrid sends out over its ties (system base), measured at its PCC;
+    β (p.u. power per p.u. frequency) > 0. ``analysis.large_ncs`` linearises exactly this law."""
+
+    def __init__(self, params: ControlParams, h_s: float, p_tie_sched_pu: float = 0.0, tie_bias_pu: float = 1.0):
+        super().__init__(params, h_s)
+        if not (math.isfinite(p_tie_sched_pu) and math.isfinite(tie_bias_pu) and tie_bias_pu > 0):
+            raise ValueError(f"tie_bias_pu must be finite and > 0 and p_tie_sched_pu finite (got {tie_bias_pu!r}, "
+                             f"{p_tie_sched_pu!r})")
+        self.p_tie_sched_pu, self.tie_bias_pu = float(p_tie_sched_pu), float(tie_bias_pu)
+
+    def step(self, k: int, f_pcc_pu: float, v_pcc_pu: float, p_pu, q_pu, p_tie_pu: float | None = None):
+        if p_tie_pu is None:
+            raise ValueError(f"sample {k}: the tie-bias MGC needs the PCC's tie-line power (p_tie_pu)")
+        return super().step(k, f_pcc_pu + (p_tie_pu - self.p_tie_sched_pu) / self.tie_bias_pu, v_pcc_pu, p_pu, q_pu)
+
+
 @dataclass(frozen=True)
 class Envelope:
     """Physical limits an LC enforces on what it is told, as field controllers do: the dispatched powers

@@ -51,11 +51,12 @@ class SampleSets:
     """
 
     def __init__(self, params: ControlParams, sources: Sequence[str], phases: Sequence[tuple[float, float]],
-                 deadline_s: float | None = None, perturbations: Sequence[tuple[float, float, float]] = ()):
+                 deadline_s: float | None = None, perturbations: Sequence[tuple[float, float, float]] = (),
+                 controller: type[MicrogridController] = MicrogridController, **controller_kw):
         self.sources = list(sources)
         self.gens = list(params.generators)
         self.phases = list(phases)
-        self.mgc = MicrogridController(params, self.phases[0][1])
+        self.mgc = controller(params, self.phases[0][1], **controller_kw)
         self.deadline_s = deadline_s
         # stable: same-time perturbations keep their order
         self.perturbations = sorted(perturbations, key=lambda p: p[0])
@@ -156,11 +157,11 @@ class SampleSets:
         self.computed.append((k, t, complete))
         self.counters["computed_samples"] += 1
         self.mgc.set_period(self._h_at(t))
-        f, v = vals["PCC"]
+        f, v, *tie = vals["PCC"]  # a networked microgrid's PCC also reports its tie-line power
         p = [vals[g][0] for g in self.gens]
         q = [vals[g][1] for g in self.gens]
         return SetComputed(t, scheduled, k, self.sample_time_s.get(k, math.nan), complete,
-                           self.mgc.step(k, f, v, p, q))
+                           self.mgc.step(k, f, v, p, q, *tie))
 
     def _h_at(self, t_s: float) -> float:
         """The reporting period in force at t (the last phase with start_s <= t): offline, a phase starts

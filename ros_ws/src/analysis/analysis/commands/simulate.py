@@ -11,6 +11,10 @@ def register(sub) -> None:
                    help="nonlinear (default) or linear: the scenario's plant model (its plant_model field) as it is "
                         "or linearised; balanced or three_phase: the nonlinear plant of that model, overriding the "
                         "scenario's plant_model")
+    p.add_argument("--microgrids", type=int, default=None, metavar="M",
+                   help="M networked copies of the scenario's microgrid joined by tie lines, each with its MGC (tie-"
+                        "line bias) and LCs, overriding the scenario's microgrids field (1: the single microgrid; the "
+                        "networked plant is the balanced nonlinear model, sparse solver)")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("validate-boundary", help="simulated vs analytic stability boundary (bisection on tau)")
@@ -56,6 +60,12 @@ def cmd_simulate(args) -> int:
     kind = args.plant
     if kind in ("balanced", "three_phase"):
         sc, kind = dataclasses.replace(sc, plant_model=kind), "nonlinear"
+    if args.microgrids is not None:
+        if args.microgrids < 1:
+            raise ValueError(f"--microgrids must be an integer >= 1 (got {args.microgrids})")
+        sc = dataclasses.replace(sc, microgrids=args.microgrids)
+    if sc.microgrids > 1:
+        return _simulate_networked(sc, kind, args)
     print(f"simulating {sc.name}: {sc.duration_s:g} s, {len(sc.events)} events, {len(sc.phases)} cyber phase(s)")
     print(f"  plant: {sc.plant_model} ({kind})")
     result = run_scenario(sc, kind)
@@ -76,6 +86,32 @@ def cmd_simulate(args) -> int:
               f"p99 {ad['p99'] * 1e3:.1f} ms over {ad['count']} commands")
     print(f"  {metrics['simulated_s']:.0f} s simulated in {result.wall_s:.1f} s wall "
           f"({metrics['simulated_s'] / max(result.wall_s, 1e-9):.0f}x real time)")
+    print("  wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def _simulate_networked(sc, kind: str, args) -> int:
+    from ..networked_hybrid import run_networked_scenario, write_networked_outputs
+
+    if kind != "nonlinear" or sc.plant_model != "balanced":
+        raise ValueError(f"--microgrids {sc.microgrids}: the networked plant is the balanced nonlinear model (got "
+                         f"--plant {args.plant}, plant_model {sc.plant_model})")
+    print(f"simulating {sc.name}: {sc.duration_s:g} s, {len(sc.events)} events, {len(sc.phases)} cyber phase(s)")
+    print(f"  plant: {sc.microgrids} networked microgrids (balanced, nonlinear, sparse)")
+    result = run_networked_scenario(sc)
+    paths = write_networked_outputs(result, args.out, plot=not args.no_plot)
+    import json
+
+    summary = json.loads(paths["summary"].read_text())
+    n_lc = sum(1 for n in result.input_names if n.startswith("omega_ref_"))
+    print(f"  {result.n_states} differential states; {len(result.samples)} MGCs, {n_lc} LCs")
+    if result.diverged:
+        print(f"  diverged: {result.diverged['message']}")
+    for mg, d in summary["microgrid"].items():
+        print(f"  {mg}: f {d['f_min_pu']:.4f}..{d['f_max_pu']:.4f} (end {d['f_end_pu']:.5f}), V {d['v_min_pu']:.4f}.."
+              f"{d['v_max_pu']:.4f}, P_tie out {d['p_tie_start_pu']:+.4f} -> {d['p_tie_end_pu']:+.4f} pu")
+    print(f"  {summary['simulated_s']:.0f} s simulated in {result.wall_s:.1f} s wall "
+          f"({summary['real_time_factor']:.1f}x real time)")
     print("  wrote " + ", ".join(str(p) for p in paths.values()))
     return 0
 
