@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from controllers.control_law import control_params_from_case, discrete_state_space
+from controllers.networked_loop import TIE_BIAS_FACTOR
 from sim_plant.networked import DescriptorModel, NetworkedMicrogrids, NetworkSpec, build_networked
 
 from .matrix_free import DescriptorOperator, MatrixFreeEvaluator
@@ -64,7 +65,7 @@ class LargeNcs:
 # fast PI (seconds, not the minutes of utility AGC) acting on the tie-flow term destabilises the tie flows:
 # measured on 3 copies (ring, default ties) ρ(0.2 s, 0.1 s) = 1.0175 and ρ(0.43 s, 0.31 s) = 1.2502, while the
 # isolated microgrid has 0.98559 and 0.96929. With factor 10 ρ equals the isolated values to 10 digits there.
-TIE_BIAS_FACTOR = 10.0
+# (the constant lives in controllers.networked_loop, shared with the simulators)
 
 _CTRL_CACHE: dict = {}
 

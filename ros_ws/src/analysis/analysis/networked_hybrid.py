@@ -9,11 +9,11 @@ microgrid has in `analysis.hybrid`, with the same rules and event order:
 * its PCC reporter (f_pcc, v_pcc and the tie-line power P_tie it measures at the PCC, the tie bus) and one LC
   per generator, all sampled at the common sample instants;
 * its own cyber link (one leg per endpoint; area 1's random streams are the scenario seed's, as in the single
-  microgrid, area i's those of `area_seed(seed, i)`);
+  microgrid, area i's those of `controllers.networked_loop.area_seed(seed, i)`);
 * its own MGC (`controllers.sample_sets.SampleSets` with `controllers.control_law.TieBiasController`): PI on
   the area control error f_pcc + (P_tie − P_tie,sched)/β and on v_pcc, dispatch by rating within the area,
-  commands to its own LCs only. β = `analysis.large_ncs.TIE_BIAS_FACTOR` × Σ S_g/(S_base R_g), the schedule
-  the operating point's tie flows: the law `analysis.large_ncs` linearises.
+  commands to its own LCs only. β = `controllers.networked_loop.TIE_BIAS_FACTOR` × Σ S_g/(S_base R_g), the
+  schedule the operating point's tie flows: the law `analysis.large_ncs` linearises.
 
 The controller parameters of each area are calibrated on its own copy's operating point
 (`control_params_from_case`), as the single microgrid's are. Scenario events name the copy, "mg2/restore_671"; an
@@ -22,15 +22,16 @@ event without a copy ("restore_671") is mg1's, so a single-microgrid scenario ru
 
 from __future__ import annotations
 
-import hashlib
 import heapq
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from controllers.control_law import ControlParams, LocalController, TieBiasController, control_params_from_case
+from controllers.control_law import LocalController, TieBiasController
 from controllers.network_model import CyberLink
+from controllers.networked_loop import NetworkedLoop, area_seed
+from controllers.networked_loop import build_networked_loop as _build_loop
 from controllers.sample_sets import SampleSets, SetComputed
 from sim_plant.errors import SimulationDiverged
 from sim_plant.schedule import PLANT_TIMES, PRIORITY, SampleSchedule
@@ -39,47 +40,12 @@ from .hybrid import SampleLog
 from .scenario import Scenario, ScenarioError
 
 
-def area_seed(seed: int, i: int) -> int:
-    """The cyber-link seed of area i (0-based): the scenario's for area 0, a hash of (seed, i) for the others,
-    so that the areas' delays and losses are independent streams."""
-    if i == 0:
-        return int(seed)
-    return int.from_bytes(hashlib.sha256(f"{int(seed)}/mg{i + 1}".encode()).digest()[:4], "little")
-
-
-@dataclass
-class NetworkedLoop:
-    """The networked plant at its operating point and every area's controller settings."""
-
-    net: object                      # sim_plant.networked.NetworkedMicrogrids
-    model: object                    # sim_plant.networked_sim.NetworkedPlantModel
-    op: object                       # sim_plant.model.Operating (the model's layout)
-    params: list[ControlParams]      # per area
-    tie_bias_pu: np.ndarray          # β per area
-    p_tie_sched_pu: np.ndarray       # P_tie at the operating point, per area
-
-
 def build_networked_loop(scenario: Scenario, n_microgrids: int | None = None) -> NetworkedLoop:
-    from sim_plant.networked import NetworkSpec
-    from sim_plant.networked_sim import build_networked_plant
-
-    from .large_ncs import TIE_BIAS_FACTOR
-
     M = scenario.microgrids if n_microgrids is None else n_microgrids
     if scenario.plant_model != "balanced":
         raise ScenarioError("plant_model", f"networked microgrids (microgrids: {M}) are built from the balanced "
                             f"plant model only (got {scenario.plant_model!r})")
-    spec = NetworkSpec(n_microgrids=M, case=scenario.case, loads=scenario.loads)
-    net, model, op = build_networked_plant(spec)
-    params = []
-    for m, o in zip(net.models, net.ops, strict=True):
-        p = control_params_from_case(m.case, o.u, np.asarray(m.outputs(o.x, o.y), float))
-        if scenario.mgc_pi is not None:
-            p = replace(p, **scenario.mgc_pi)
-        params.append(p)
-    beta = np.array([TIE_BIAS_FACTOR * float(np.sum(p.s_ratio / p.droop_f_pu)) for p in params])
-    sched = np.asarray(model.tie_powers(op.y), float)
-    return NetworkedLoop(net, model, op, params, beta, sched)
+    return _build_loop(scenario.case, scenario.loads, M, scenario.mgc_pi)
 
 
 @dataclass
