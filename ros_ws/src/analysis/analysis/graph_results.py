@@ -170,6 +170,8 @@ def summarise_run(run_dir: Path, outcome, log=print, plots: bool = True) -> dict
     from .verdict import run_metrics
 
     run_dir = Path(run_dir)
+    if load_run_config(run_dir)["scenario"].get("microgrids", 1) > 1:
+        return _summarise_networked(run_dir, outcome, log)
     res = load_run_result(run_dir)
     metrics = run_metrics(res)
     metrics["ros"] = ros_metrics(run_dir)
@@ -238,6 +240,39 @@ def describe_scheduling(by_node: dict) -> str:
     return text + (f" (refused: {refused[0]})" if refused else "")
 
 
+def _summarise_networked(run_dir: Path, outcome, log=print) -> dict:
+    """summary.json of a networked run: the launcher's outcome, the plant's figures and each microgrid's PCC
+    extremes and tie flow (the single microgrid's verdict and plots are not computed for it)."""
+    from microgrid_graph.launcher import describe_exit
+
+    from .run_outputs import write_json
+
+    cfg = load_run_config(run_dir)
+    tr = load_trajectory(run_dir)
+    plant = _node_json(run_dir, "plant")
+    names, y = tr["output_names"], tr["outputs"]
+    per_mg = {}
+    for i in range(cfg["scenario"]["microgrids"]):
+        mg = f"mg{i + 1}"
+        if y.shape[0] == 0 or f"f_pcc_{mg}" not in names:
+            continue
+        f, v, pt = (y[:, names.index(f"{q}_{mg}")] for q in ("f_pcc", "v_pcc", "p_tie"))
+        per_mg[mg] = {"f_min_pu": float(f.min()), "f_max_pu": float(f.max()), "v_min_pu": float(v.min()),
+                      "v_max_pu": float(v.max()), "p_tie_start_pu": float(pt[0]), "p_tie_end_pu": float(pt[-1])}
+    summary = {"scenario": cfg["scenario"]["name"], "microgrids": cfg["scenario"]["microgrids"],
+               "microgrid": per_mg,
+               "ros": {"status": outcome.status, "message": outcome.message, "domain_id": outcome.domain_id,
+                       "clock": cfg["clock"]["mode"], "launcher_wall_s": outcome.wall_s,
+                       "plant_wall_s": plant.get("wall_s"), "simulated_s": plant.get("simulated_s"),
+                       "counters": plant.get("counters"), "solver": plant.get("solver"),
+                       "nodes": {n: describe_exit(v["exit_status"]) for n, v in outcome.nodes.items()},
+                       "recording": str(run_dir / "run.mcap") if (run_dir / "run.mcap").exists() else None}}
+    write_json(run_dir / "summary.json", summary)
+    log(f"  {summary['microgrids']} networked microgrids, {outcome.status}: {plant.get('simulated_s', 0):g} s "
+        f"simulated, plant {plant.get('wall_s', 0):.1f} s wall")
+    return summary
+
+
 def resolve_run_config(sc: Scenario):
     """The scenario as the graph's run configuration (clock, run directory and key are the launcher's)."""
     import dataclasses
@@ -265,6 +300,7 @@ def resolve_run_config(sc: Scenario):
             "mgc_deadline_s": sc.mgc_deadline_s, "mgc_pi": sc.mgc_pi,
             "lc_timeout_s": None if math.isinf(sc.lc_timeout_s) else sc.lc_timeout_s,
             "envelope": dataclasses.asdict(sc.envelope), "plant_model": sc.plant_model,
+            **({"microgrids": sc.microgrids} if sc.microgrids > 1 else {}),
         },
         "generators": gens,
         "participants": participants(gens),

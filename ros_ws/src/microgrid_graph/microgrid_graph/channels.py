@@ -52,9 +52,12 @@ class Channels:
         ``senders`` (names; None: any), and for which ``check(msg)`` returns None (else the reason)."""
         decode = _decoder(msg_type)
         allowed = None if senders is None else frozenset(senders)
+        # the MAC covers the name on the wire, as the publisher signs it: with a remapping (a networked run's
+        # /mg2/plant/sample for /plant/sample) that is the resolved name; without, the same string
+        wire = self.gnode.node.resolve_topic_name(topic)
 
         def on_raw(data: bytes) -> None:
-            msg, reason = self.verifier.verify(topic, bytes(data), decode)
+            msg, reason = self.verifier.verify(wire, bytes(data), decode)
             if reason is None and allowed is not None and msg.auth.sender_id not in allowed:
                 reason = "unknown_sender"
             if reason is None and check is not None:

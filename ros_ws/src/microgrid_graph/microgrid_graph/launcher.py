@@ -55,6 +55,7 @@ NODE_MODULES = {
     "lc": "microgrid_graph.nodes.lc",
 }
 RECORDER_MODULE = "microgrid_graph.nodes.recorder"
+NETWORKED_PLANT_MODULE = "microgrid_graph.nodes.networked_plant"  # microgrids > 1 (microgrid_graph.areas)
 RECORDER = "recorder"
 # --foxglove: the live view (Foxglove WebSocket), not a participant; stopped with the recorder
 LIVE_VIEW_MODULE = "microgrid_graph.nodes.live_view"
@@ -362,6 +363,8 @@ class GraphRun:
                 "-p", f"output_dir:={self.out}", *extra]
 
     def _plan(self, cfg: RunConfig) -> list[NodeProc]:
+        if cfg.scenario.microgrids > 1:
+            return self._plan_networked(cfg)
         logs = self.out / "logs"
         plan = []
         if self.record:
@@ -383,6 +386,39 @@ class GraphRun:
         plant_extra = ["-p", f"clock:={self.clock}", "-p", f"rate:={float(self.rate)!r}"]
         plan.append(NodeProc(PLANT, self._argv(NODE_MODULES[PLANT], PLANT, plant_extra), logs / f"{PLANT}.log"))
         return [n for n in plan if n.name not in self.external]
+
+    def _plan_networked(self, cfg: RunConfig) -> list[NodeProc]:
+        """Networked microgrids (microgrid_graph.areas): the single microgrid's participants once per microgrid,
+        each set in its namespace /mgI with its topics remapped there (node names mg1/mgc, mg2/lc_G1, ...: their
+        logs and summaries under logs/mgI/, nodes/mgI/), and one plant for the whole networked plant."""
+        from .areas import remap_args
+
+        unsupported = [(self.clock != "lockstep", "--clock realtime"), (bool(self.external), "--external"),
+                       (bool(self.respawn), "--respawn"), (self.hosts_arg is not None, "--hosts"),
+                       (self.live_view is not None, "--foxglove")]
+        for bad, what in unsupported:
+            if bad:
+                raise LaunchError(f"microgrids = {cfg.scenario.microgrids}: {what} is not supported for networked "
+                                  "microgrids (lockstep on one host only)")
+        logs = self.out / "logs"
+        plan = []
+        if self.record:
+            topics = " ".join(f"{t}:{ty}" for t, ty in recorded_topics(cfg.generators, cfg.scenario.microgrids))
+            argv = [sys.executable, "-m", RECORDER_MODULE, "--ros-args", "-p", f"output:={self.out / 'run.mcap'}",
+                    "-p", f"topics:={topics}"]
+            plan.append(NodeProc(RECORDER, argv, logs / f"{RECORDER}.log"))
+        for i in range(cfg.scenario.microgrids):
+            ns = f"mg{i + 1}"
+            remap = remap_args(i, cfg.generators)
+            nodes = [(LINK, NODE_MODULES[LINK], []), (MGC, NODE_MODULES[MGC], []),
+                     (PCC_REPORTER, NODE_MODULES[PCC_REPORTER], [])]
+            nodes += [(lc_name(g), NODE_MODULES["lc"], ["-p", f"generator:={g}"]) for g in cfg.generators]
+            for name, module, extra in nodes:
+                plan.append(NodeProc(f"{ns}/{name}", self._argv(module, name, [*extra, *remap]),
+                                     logs / ns / f"{name}.log"))
+        plant_extra = ["-p", f"clock:={self.clock}", "-p", f"rate:={float(self.rate)!r}"]
+        plan.append(NodeProc(PLANT, self._argv(NETWORKED_PLANT_MODULE, PLANT, plant_extra), logs / f"{PLANT}.log"))
+        return plan
 
     def external_instructions(self) -> list[str]:
         """What the user must start for each external participant (printed before the run starts)."""

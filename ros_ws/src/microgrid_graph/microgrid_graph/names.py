@@ -26,6 +26,7 @@ TOPIC_MGC_ROUND = "/mgc/round"              # SyncStep (the MGC's DONE)      MGC
 TOPIC_LOSS = "/link/loss"                   # LossNotice                     cyber link -> MGC, plant
 TOPIC_LINK_STATUS = "/link/status"          # LinkStatus                     cyber link -> anyone
 TOPIC_EVENTS = "/run/events"                # RunEvent                       any -> recorder
+TOPIC_TIE = "/plant/tie"                    # PlantSample (networked: P_tie)  plant -> PCC reporter
 
 
 def participants(generators: list[str]) -> list[str]:
@@ -42,8 +43,16 @@ def topic_field_command(generator: str) -> str:
 MI = "microgrid_interfaces/msg/"
 
 
-def recorded_topics(generators: list[str]) -> list[tuple[str, str]]:
-    """Every topic of the graph with its type (what the recorder subscribes to)."""
+def recorded_topics(generators: list[str], microgrids: int = 1) -> list[tuple[str, str]]:
+    """Every topic of the graph with its type (what the recorder subscribes to); networked microgrids: every
+    microgrid's topics in its namespace (microgrid_graph.areas)."""
+    if microgrids > 1:
+        from .areas import area_topics, in_area
+
+        local = set(area_topics(generators))
+        types = dict(recorded_topics(generators)) | {TOPIC_TIE: MI + "PlantSample"}
+        glob = [(t, ty) for t, ty in recorded_topics(generators) if t not in local]
+        return glob + [(in_area(t, i), types[t]) for i in range(microgrids) for t in area_topics(generators)]
     return [
         (TOPIC_CLOCK, "rosgraph_msgs/msg/Clock"), (TOPIC_SAMPLE, MI + "PlantSample"), (TOPIC_STATE, MI + "PlantState"),
         (TOPIC_APPLIED, MI + "Setpoint"), (TOPIC_SETPOINT, MI + "Setpoint"), (TOPIC_STEP, MI + "SyncStep"),
@@ -59,8 +68,11 @@ def expected_readers(topic: str, cfg) -> int:
     """Subscriptions a topic has once the whole graph is up (the recorder, if in the run, reads every
     topic). Nodes announce READY only when their publishers see that many, so that no reader, the
     recorder included, misses the first messages of the run."""
+    from .areas import local_topic
+
+    topic = local_topic(topic)  # networked microgrids: every microgrid's sub-graph is the single one
     ng = len(cfg.generators)
-    graph = {TOPIC_SAMPLE: 1 + ng, TOPIC_STEP: len(cfg.participants), TOPIC_DONE: 1,
+    graph = {TOPIC_TIE: 1,TOPIC_SAMPLE: 1 + ng, TOPIC_STEP: len(cfg.participants), TOPIC_DONE: 1,
              TOPIC_FIELD_MEASUREMENT: 1, TOPIC_MGC_MEASUREMENT: 1, TOPIC_MGC_COMMAND: 1, TOPIC_MGC_ROUND: ng,
              TOPIC_SETPOINT: 1, TOPIC_LOSS: 1 + ng, TOPIC_CLOCK: 0, TOPIC_STATE: 0, TOPIC_APPLIED: 0,
              TOPIC_LINK_STATUS: 0, TOPIC_EVENTS: 0}

@@ -64,6 +64,9 @@ class GraphNode:
         if self.output_dir is None:
             return
         d = self.output_dir / "nodes"
+        ns = self.node.get_namespace().strip("/")
+        if ns:  # a networked run's /mg2/mgc: nodes/mg2/mgc.json
+            d = d / ns
         tmp = d / f"{self.name}.json.tmp"
         cpu = time.process_time()
         data = {**data, "cpu_s": cpu, "cpu_run_s": cpu - self.cpu_at_start if self.cpu_at_start is not None else None,

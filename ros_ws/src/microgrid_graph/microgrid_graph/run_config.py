@@ -77,6 +77,8 @@ class ScenarioSpec(_Strict):
     lc_timeout_s: PositiveFloat | None = None
     envelope: Envelope = Envelope()
     plant_model: Literal["balanced", "three_phase"] = "balanced"  # controllers.closed_loop.PLANT_MODELS
+    # networked microgrids (microgrid_graph.areas): this many copies of the case joined by tie lines
+    microgrids: Annotated[int, Field(ge=1)] = 1
 
     @field_validator("envelope", mode="before")
     @classmethod
@@ -90,6 +92,8 @@ class ScenarioSpec(_Strict):
         for i, ph in enumerate(self.phases[1:], 1):
             if ph.start_s <= self.phases[i - 1].start_s:
                 raise ValueError(f"phases[{i}].start_s must increase (got {ph.start_s})")
+        if self.microgrids > 1 and self.plant_model != "balanced":
+            raise ValueError(f"microgrids = {self.microgrids} needs plant_model balanced (got {self.plant_model!r})")
         return self
 
 

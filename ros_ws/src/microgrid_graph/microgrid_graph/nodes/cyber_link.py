@@ -26,7 +26,9 @@ import sys
 import numpy as np
 
 from controllers.network_model import DELAY_KINDS, CyberLink
+from controllers.networked_loop import area_seed
 
+from ..areas import area_index
 from ..checks import check_command, check_measurement
 from ..names import (
     LINK,
@@ -57,7 +59,8 @@ class CyberLinkNode(Participant):
 
         self._LossNotice, self._LinkStatus = LossNotice, LinkStatus
         sc = self.cfg.scenario
-        self.seed = sc.seed
+        area = area_index(self)  # networked microgrids: each microgrid's link has its own random streams
+        self.seed = sc.seed if area is None else area_seed(sc.seed, area)
         self.phase_links = [ph.link(self.seed) for ph in self.cfg.phases]
         self.link = CyberLink(self.phase_links[0], self.cfg.sources)
         self._phase = 0

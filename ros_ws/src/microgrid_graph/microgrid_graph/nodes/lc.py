@@ -31,6 +31,7 @@ import sys
 from controllers.closed_loop import build_closed_loop
 from controllers.control_law import Command, LocalController
 
+from ..areas import area_index, networked_loop
 from ..checks import DONE, check_command, check_loss, check_sync
 from ..clock import default_lc_lead_s
 from ..names import LINK, MGC, TOPIC_LOSS, TOPIC_MGC_ROUND, TOPIC_SETPOINT, lc_name, topic_field_command
@@ -53,7 +54,9 @@ class LcNode(Reporter):
         self.lead_s = float(self.node.declare_parameter("lead_s", default_lc_lead_s(self.cfg.scenario.dt_s)).value)
         self.generator = self.source = gen
         sc = self.cfg.scenario
-        params = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params
+        area = area_index(self)  # networked microgrids: calibrated on its own microgrid's operating point
+        params = (build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params if area is None
+                  else networked_loop(sc).params[area])
         self.i = params.generators.index(gen)
         self.reorder = self.cfg.phases[0].reorder  # as the offline simulator: the first phase's policy
         self.lc = LocalController(params, gen, self.cfg.lc_timeout_s, self.cfg.phases[0].h_s,

@@ -32,9 +32,10 @@ import sys
 import numpy as np
 
 from controllers.closed_loop import build_closed_loop
-from controllers.control_law import MicrogridController
+from controllers.control_law import MicrogridController, TieBiasController
 from controllers.sample_sets import REPORT, SampleSets
 
+from ..areas import area_index, networked_loop
 from ..checks import check_loss, check_measurement
 from ..launcher import RESPAWN_ENV
 from ..names import LINK, MGC, TOPIC_LOSS, TOPIC_MGC_COMMAND, TOPIC_MGC_MEASUREMENT, TOPIC_MGC_ROUND
@@ -66,11 +67,21 @@ class MgcNode(Participant):
 
         self._Command = Command
         sc = self.cfg.scenario
-        params = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params
-        if sc.mgc_pi is not None:  # the scenario's tuning (mgc.pi), as the offline simulator's
-            params = dataclasses.replace(params, **sc.mgc_pi)
+        # networked microgrids: this microgrid's parameters and its tie-bias controller (microgrid_graph.areas)
+        self.area = area_index(self)
+        kw = {}
+        if self.area is None:
+            params = build_closed_loop(sc.case, sc.loads, plant_model=sc.plant_model).params
+            if sc.mgc_pi is not None:  # the scenario's tuning (mgc.pi), as the offline simulator's
+                params = dataclasses.replace(params, **sc.mgc_pi)
+        else:
+            loop = networked_loop(sc)
+            params = loop.params[self.area]  # mgc.pi already in
+            kw = {"controller": TieBiasController, "p_tie_sched_pu": float(loop.p_tie_sched_pu[self.area]),
+                  "tie_bias_pu": float(loop.tie_bias_pu[self.area])}
         self.core = SampleSets(params, self.cfg.sources, [(ph.start_s, ph.h_s) for ph in self.cfg.phases],
-                               sc.mgc_deadline_s, [(p.at_s, p.delta_f_pu, p.delta_v_pu) for p in sc.perturbations])
+                               sc.mgc_deadline_s, [(p.at_s, p.delta_f_pu, p.delta_v_pu) for p in sc.perturbations],
+                               **kw)
         self.sources = self.cfg.sources
         q = protocol_qos()
         ch = self.channels
@@ -134,7 +145,10 @@ class MgcNode(Participant):
         self.outcomes.setdefault(int(msg.sample_index), {})[msg.endpoint] = None
 
     def _add_report(self, msg) -> None:
-        vals = (msg.f_pu, msg.v_pu) if msg.source == "PCC" else (msg.p_pu, msg.q_pu)
+        if msg.source == "PCC":  # networked: the PCC also measures the tie-line power (p_pu)
+            vals = (msg.f_pu, msg.v_pu) if self.area is None else (msg.f_pu, msg.v_pu, msg.p_pu)
+        else:
+            vals = (msg.p_pu, msg.q_pu)
         self.core.add_report(int(msg.sample_index), msg.source, vals, msg.delivered_time_s,
                              msg.sent_time_s - msg.sampled_time_s, sampled_s=msg.sampled_time_s)
 
