@@ -216,7 +216,7 @@ class NetworkedPlantModel:
         """d(f, g)/d(x, y) (sparse): each copy's block by complex step on its own variables, plus the ties."""
         nx1 = self.nx1
         data, rows, cols = [], [], []
-        for i, (m, xs, us, yi) in enumerate(zip(self.models, self.x_sl, self.u_sl, self.y_idx, strict=True)):
+        for m, xs, us, yi in zip(self.models, self.x_sl, self.u_sl, self.y_idx, strict=True):
             ui = u[us]
             J = complex_step_jacobian(lambda zz, m=m, ui=ui: np.concatenate(m.fg(zz[:nx1], zz[nx1:], ui)),
                                       np.concatenate([x[xs], y[yi]]))
