@@ -182,3 +182,23 @@ def test_cli_simulate_microgrids(tmp_path, capsys):
     assert "--microgrids must be an integer >= 1 (got 0)" in capsys.readouterr().err
     assert main(["simulate", str(sc), "--microgrids", "2", "--plant", "linear", "--out", str(tmp_path / "q")]) == 2
     assert "--microgrids 2" in capsys.readouterr().err
+
+
+def test_mgncs_run_plans_one_namespace_per_microgrid(tmp_path, capsys):
+    """The launcher's plan of a networked run (nothing started): each microgrid's participants in /mgI with
+    its topics remapped there, one networked plant, the recorder on every microgrid's topics; realtime refused."""
+    sc = tmp_path / "sc.yaml"
+    sc.write_text("name: two\nmicrogrids: 2\nduration_s: 3\ncyber: {h_s: 0.43, down: {delay_s: 0.31}}\n")
+    assert main(["run", str(sc), "--out", str(tmp_path / "r"), "--prepare-only"]) == 0
+    plan = dict(line.split(": ", 1) for line in capsys.readouterr().out.splitlines() if ": " in line)
+    names = {f"mg{i}/{n}" for i in (1, 2) for n in ("cyber_link", "mgc", "pcc_reporter", "lc_G1", "lc_G2", "lc_G3")}
+    assert names | {"plant", "recorder"} <= set(plan)
+    assert "-r __ns:=/mg2" in plan["mg2/lc_G3"] and "-r /field/G3/command:=/mg2/field/G3/command" in plan["mg2/lc_G3"]
+    assert "-r __node:=lc_G3" in plan["mg2/lc_G3"]
+    assert "microgrid_graph.nodes.networked_plant" in plan["plant"] and "__ns" not in plan["plant"]
+    for topic in ("/mg1/plant/tie", "/mg2/mgc/command", "/mg2/sync/done", "/clock", "/plant/state"):
+        assert f" {topic}:" in " " + plan["recorder"].split("topics:=", 1)[1]
+    cfg = json.loads((tmp_path / "r" / "run_config.json").read_text())
+    assert cfg["scenario"]["microgrids"] == 2
+    assert main(["run", str(sc), "--out", str(tmp_path / "s"), "--prepare-only", "--clock", "realtime"]) == 2
+    assert "microgrids = 2: --clock realtime is not supported" in capsys.readouterr().err
