@@ -202,3 +202,28 @@ def test_mgncs_run_plans_one_namespace_per_microgrid(tmp_path, capsys):
     assert cfg["scenario"]["microgrids"] == 2
     assert main(["run", str(sc), "--out", str(tmp_path / "s"), "--prepare-only", "--clock", "realtime"]) == 2
     assert "microgrids = 2: --clock realtime is not supported" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("h_s", "tau_s", "n_samples"), [(0.45, 0.4, 60), (0.43, 0.31, 120)])
+def test_closed_loop_grows_at_the_analysers_spectral_radius(h_s, tau_s, n_samples):
+    """The nonlinear networked closed loop (both tie-bias MGCs, six LCs, a constant delay) after a 1e-5 integrator
+    kick: the sampled deviation grows or decays per sample at ρ of analysis.large_ncs's lifted model of the same
+    two microgrids (ρ = 1.1056 and 0.9693 here). Envelope of the sampled outputs (max over 10 samples) from sample
+    N/3 to N − 10; measured |est/ρ − 1| = 0.30 % and 0.19 %."""
+    from analysis.large_ncs import networked_ncs
+
+    rho = networked_ncs(NetworkSpec(n_microgrids=2)).evaluator().rho(h_s, tau_s)
+    sc = parse_scenario({"name": "kick", "microgrids": 2, "duration_s": h_s * n_samples + 1e-3,
+                         "cyber": {"h_s": h_s, "down": {"delay_s": tau_s}},
+                         "perturbations": [{"at_s": 0.0, "kind": "integrator_kick", "delta_f_pu": 1e-5,
+                                            "delta_v_pu": 0.0}]})
+    r = run_networked_scenario(sc)
+    assert r.diverged is None
+    Y = np.concatenate([np.array([[s.values["PCC"][0], *(s.values[g][0] for g in ("G1", "G2", "G3"))]
+                                  for s in logs]) for logs in r.samples.values()], axis=1)
+    norm = np.linalg.norm(Y - Y[0], axis=1)
+    w, a = 10, n_samples // 3
+    b = n_samples - w
+    est = (norm[b:b + w].max() / norm[a:a + w].max()) ** (1.0 / (b - a))
+    assert abs(est / rho - 1.0) < 0.01, (est, rho)
+    assert (rho > 1.0) == (est > 1.0)
