@@ -86,8 +86,9 @@ class Channels:
             text = f"{topic}{who}: {reason}{f' ({detail})' if detail else ''} [{n} so far]"
             self.gnode.log.warning(f"rejected {text}")
             try:
-                self.pub_events.publish(self._RunEvent(time_s=float(self.gnode.clock.now()), source=self.gnode.name,
-                                                       kind="rejected", name=kind, detail=text[:400]))
+                self.pub_events.publish(self._RunEvent(time_s=float(self.gnode.clock.now()),
+                                                       source=self.gnode.event_source, kind="rejected", name=kind,
+                                                       detail=text[:400]))
             except Exception:  # noqa: BLE001 - reporting must not fail the node (context shutting down)
                 pass
 

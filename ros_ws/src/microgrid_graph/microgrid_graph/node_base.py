@@ -30,6 +30,9 @@ class GraphNode:
 
         self.node = rclpy.create_node(default_name)
         self.name = self.node.get_name()
+        # on the shared /run/events: "mg2/mgc" for a networked run's node in /mg2, else the plain name
+        ns = self.node.get_namespace().strip("/")
+        self.event_source = f"{ns}/{self.name}" if ns else self.name
         self.log = self.node.get_logger()
         path = self.node.declare_parameter("config", "").value
         if not path:
@@ -108,7 +111,7 @@ class GraphNode:
     def event(self, pub, t_s: float, kind: str, name: str, detail: str = "") -> None:
         from microgrid_interfaces.msg import RunEvent
 
-        pub.publish(RunEvent(time_s=float(t_s), source=self.name, kind=kind, name=name, detail=detail))
+        pub.publish(RunEvent(time_s=float(t_s), source=self.event_source, kind=kind, name=name, detail=detail))
 
     def on_interrupt(self) -> None:
         """SIGINT/SIGTERM: write what there is (subclasses)."""
