@@ -227,3 +227,14 @@ def test_closed_loop_grows_at_the_analysers_spectral_radius(h_s, tau_s, n_sample
     est = (norm[b:b + w].max() / norm[a:a + w].max()) ** (1.0 / (b - a))
     assert abs(est / rho - 1.0) < 0.01, (est, rho)
     assert (rho > 1.0) == (est > 1.0)
+
+
+def test_single_microgrid_tools_refuse_a_networked_scenario(tmp_path, capsys):
+    from analysis.hybrid import run_scenario
+
+    with pytest.raises(ScenarioError, match=r"^microgrids: analysis\.hybrid\.run_scenario runs the single"):
+        run_scenario(_scenario())
+    sc = tmp_path / "sc.yaml"
+    sc.write_text("name: two\nmicrogrids: 2\nduration_s: 3\ncyber: {h_s: 0.43}\n")
+    assert main(["montecarlo", str(sc), "--runs", "2", "--out", str(tmp_path / "m")]) == 2
+    assert "microgrids: mgncs montecarlo runs the single microgrid (got microgrids: 2)" in capsys.readouterr().err

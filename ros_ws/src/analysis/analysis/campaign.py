@@ -168,7 +168,7 @@ def _dos(path: str, v: Any) -> Dos | None:
 
 
 def parse_campaign(data: Any, source: str = "<dict>") -> CampaignSpec:
-    from .scenario import ScenarioError, load_scenario
+    from .scenario import ScenarioError, load_scenario, require_single_microgrid
 
     top = _mapping("", data, TOP_KEYS)
     if "name" not in top:
@@ -178,7 +178,7 @@ def parse_campaign(data: Any, source: str = "<dict>") -> CampaignSpec:
     scenarios = [str(s) for s in _list("scenarios", top.get("scenarios"), ["restoration"])]
     for i, s in enumerate(scenarios):
         try:
-            load_scenario(_resolve(s, source))
+            require_single_microgrid(load_scenario(_resolve(s, source)), "a campaign")
         except (ScenarioError, FileNotFoundError, ValueError) as exc:
             raise CampaignError(f"scenarios[{i}]", f"{s!r}: {exc}") from None
     duration = _num("duration_s", top.get("duration_s", 60.0), positive=True)

@@ -235,6 +235,9 @@ def run_scenario(scenario: Scenario, plant_kind: str = "nonlinear", progress: bo
     from controllers.closed_loop import build_closed_loop
     from sim_plant.simulate import Simulator, Trace
 
+    from .scenario import require_single_microgrid
+
+    require_single_microgrid(scenario, "analysis.hybrid.run_scenario")  # networked: analysis.networked_hybrid
     loop = build_closed_loop(scenario.case, scenario.loads, plant_model=scenario.plant_model)
     case, model, op, params = loop.case, loop.model, loop.op, loop.params
     if scenario.mgc_pi is not None:  # the scenario's MGC tuning (mgc.pi) instead of the case's

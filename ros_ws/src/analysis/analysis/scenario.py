@@ -267,6 +267,13 @@ def parse_scenario(data: Any, source: str = "<dict>") -> Scenario:
     )
 
 
+def require_single_microgrid(sc: Scenario, what: str) -> None:
+    """Refuse a networked scenario where only the single microgrid is modelled (instead of silently running one)."""
+    if sc.microgrids > 1:
+        raise ScenarioError("microgrids", f"{what} runs the single microgrid (got microgrids: {sc.microgrids}); "
+                            "networked microgrids run in mgncs simulate and mgncs run")
+
+
 def parse_envelope(path: str, data: Any) -> Envelope:
     """lc.envelope: {omega_ref_pu: [lo, hi], v_ref_pu: [lo, hi], p_frac: [lo, hi], q_frac: [lo, hi]};
     a range not given keeps its default."""

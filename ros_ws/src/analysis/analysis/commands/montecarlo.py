@@ -64,6 +64,9 @@ def cmd_montecarlo(args) -> int:
                                   rho2=not args.no_rho2, rho2_bins=args.rho2_bins)
     settings.check()  # before loading anything: a bad option is named at once
     sc = load_scenario(args.scenario)
+    from ..scenario import require_single_microgrid
+
+    require_single_microgrid(sc, "mgncs montecarlo")
     ph = sc.phases[-1]
     print(f"montecarlo {sc.name}: {settings.runs} runs of {settings.duration_s:g} s, {settings.plant} plant, "
           f"h = {ph.h_s:g} s, mean total delay {ph.link.nominal_total_delay_s * 1e3:.1f} ms, "
