@@ -402,6 +402,7 @@ class GraphRun:
 
         unsupported = [(self.clock != "lockstep", "--clock realtime"), (bool(self.external), "--external"),
                        (bool(self.respawn), "--respawn"), (self.hosts_arg is not None, "--hosts"),
+                       (self.containers is not None, "--containers"),
                        (self.live_view is not None, "--foxglove")]
         for bad, what in unsupported:
             if bad:
