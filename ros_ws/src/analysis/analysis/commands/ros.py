@@ -116,7 +116,8 @@ def register(sub) -> None:
     p.add_argument("file")
     p.set_defaults(func=cmd_keygen)
 
-    p = sub.add_parser("inject", help="change the cyber link of a running graph (delay, jitter, loss, blackout)")
+    p = sub.add_parser("inject", help="change the cyber link of a running graph (delay, jitter, loss, blackout); "
+                       "with --run through the run's control socket, without joining the DDS domain")
     p.add_argument("--leg", choices=["up", "down", "both"], default="both")
     p.add_argument("--delay", type=float, default=None, metavar="S", help="one-way delay of the leg(s) in s")
     p.add_argument("--jitter", type=float, default=None, metavar="S", help="extra uniform jitter in [0, S]")
@@ -276,32 +277,48 @@ def _client(args):
     return GraphClient(domain, isolation=not args.no_isolation)
 
 
+def _inject_client(args):
+    """--run DIR: the run's control socket (joins no DDS domain: a participant joining and leaving stalled the
+    graph's traffic by up to 0.28 s, docs/ros_graph.md); --domain-id, or a run without the socket: DDS."""
+    from microgrid_graph.control_socket import ControlClient, ControlError, socket_path
+    from microgrid_graph.names import LINK
+
+    if args.run and args.node.lstrip("/") == LINK and socket_path(args.run).exists():
+        try:
+            return ControlClient(args.run, timeout_s=args.timeout)
+        except ControlError:
+            pass  # gone in between: the run ended; the DDS path says so in its own words
+    return _client(args)
+
+
 def _guard(fn):
     """GraphError -> one-line user error."""
     def wrapped(args):
         from microgrid_graph.client import GraphError
+        from microgrid_graph.control_socket import ControlError
 
         from ..cli import UserError
 
         try:
             return fn(args)
-        except GraphError as exc:
+        except (GraphError, ControlError) as exc:
             raise UserError(str(exc)) from None
     return wrapped
 
 
 @_guard
 def cmd_inject(args) -> int:
-    from microgrid_graph.client import inject
+    from microgrid_graph.client import GraphClient, inject
 
-    with _client(args) as c:
+    with _inject_client(args) as c:
         ok, reason, values = inject(c, args.leg, args.delay, args.jitter, args.loss, args.blackout, args.for_s,
                                     node=args.node, timeout=args.timeout)
     sent = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
     if not ok:
         print(f"mgncs inject: refused by /{args.node.lstrip('/')}: {reason}", file=sys.stderr)
         return 2
-    print(f"injected into /{args.node.lstrip('/')} (ROS_DOMAIN_ID {c.domain_id}): {sent}")
+    via = f"ROS_DOMAIN_ID {c.domain_id}" if isinstance(c, GraphClient) else "control socket"
+    print(f"injected into /{args.node.lstrip('/')} ({via}): {sent}")
     return 0
 
 

@@ -15,6 +15,10 @@ Run-time parameters (validated; a refusal names the parameter and the reason):
   blackout_leg      up | down | both (default both)
   injection_until_s at this simulation time the injected leg settings revert to the scenario's (-1: never)
   status_period_s   LinkStatus period on the wall clock (default 1.0)
+
+They are set through the parameter services or, without joining the domain, through RUN/control.sock
+(``microgrid_graph.control_socket``, what `mgncs inject --run RUN` uses): both end in
+``set_parameters_atomically`` on this node's thread.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 from controllers.network_model import DELAY_KINDS, CyberLink
 
 from ..checks import check_command, check_measurement
+from ..control_socket import ControlServer, socket_path
 from ..names import (
     LINK,
     MGC,
@@ -110,6 +115,51 @@ class CyberLinkNode(Participant):
         nd.add_on_set_parameters_callback(self._on_set_parameters)
         if period > 0:
             nd.create_timer(period, self.publish_status)
+        self.control = None
+        if self.output_dir is not None:
+            try:
+                self.control = ControlServer(socket_path(self.output_dir))
+            except OSError as exc:
+                self.log.warning(f"no control socket in {self.output_dir} ({exc}): `mgncs inject --run` "
+                                 "falls back to the parameter services")
+
+    # --- control socket -------------------------------------------------------------------------------
+    def poll(self) -> None:
+        if self.control is not None:
+            self.control.serve_pending(self._on_control)
+
+    def _on_control(self, req: dict) -> dict:
+        """A request from RUN/control.sock, on this node's thread (see control_socket)."""
+        from rclpy.parameter import Parameter
+
+        op = req.get("op")
+        if op == "get":
+            names = req.get("names")
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                return {"ok": False, "error": "get: names must be a list of parameter names"}
+            missing = [n for n in names if not self.node.has_parameter(n)]
+            if missing:
+                return {"ok": False, "error": f"node {self.name} has no parameter {missing[0]!r}"}
+            return {"ok": True, "values": {n: self.node.get_parameter(n).value for n in names}}
+        if op == "set":
+            values = req.get("values")
+            if not isinstance(values, dict) or not values:
+                return {"ok": False, "error": "set: values must be a non-empty object {name: value}"}
+            try:
+                params = [Parameter(n, value=v) for n, v in values.items()]
+            except TypeError as exc:
+                return {"ok": False, "error": f"set: {exc}"}
+            # what the parameter service does: undeclared names are refused, the callback validates
+            undeclared = [p.name for p in params if not self.node.has_parameter(p.name)]
+            if undeclared:
+                return {"ok": True, "successful": False, "reason": f"{undeclared[0]}: parameter not declared"}
+            res = self.node.set_parameters_atomically(params)
+            return {"ok": True, "successful": bool(res.successful), "reason": res.reason}
+        if op == "sim_time":
+            if not self.started:
+                return {"ok": False, "error": "the run has not started (no step yet)"}
+            return {"ok": True, "sim_time_s": float(self.clock.now())}
+        return {"ok": False, "error": f"unknown op {op!r} (get, set, sim_time)"}
 
     # --- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params):
@@ -301,6 +351,8 @@ class CyberLinkNode(Participant):
                 extra_delay_s=float(extra), loss_probability=float(cfg.loss_probability), blackout=bool(blackout)))
 
     def on_end(self, msg) -> None:
+        if self.control is not None:
+            self.control.close()
         try:
             self.publish_status()
         except Exception:  # noqa: BLE001 - stopped by a signal: the context is already shut down
