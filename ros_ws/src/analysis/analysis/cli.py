@@ -100,6 +100,13 @@ def _stdout_gone() -> int:
 def main(argv: list[str] | None = None) -> int:
     from sim_plant.errors import CaseError
 
+    if argv is None and sys.argv[1:2] == ["inject"]:
+        # `mgncs inject` does nothing time-critical, but its start-up (0.3 s of CPU, mostly the imports below)
+        # ran at the priority of the realtime plant of the run it changes, on the same cores
+        try:
+            os.nice(19)
+        except OSError:
+            pass
     parser = build_parser()
     args = parser.parse_args(join_negative_values(parser, list(sys.argv[1:] if argv is None else argv)))
     try:
