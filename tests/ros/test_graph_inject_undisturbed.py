@@ -4,8 +4,8 @@ within 1 ms. The excess is achieved - configured delay of each setpoint (the sum
 accepted injection that changes the configured delay does not show in it; only a disturbance of the graph does.
 
 With the calls through DDS (`mgncs inject --domain-id`: a new participant joins and leaves the domain each time)
-this test measured p99 4.01 -> 26.90 ms and 4.03 -> 31.04 ms. Through the control socket it passed 7 of 12 runs on a
-shared 2-core VM: the failures (-2.33 to +6.00 ms, 3 of 5 with the run without injections as the worse one) are
+this test measured p99 4.01 -> 26.90 ms and 4.03 -> 31.04 ms. Through the control socket it passed 8 of 14 runs on a
+shared 2-core VM: the failures (-2.33 to +6.00 ms, 3 of 6 with the run without injections as the worse one) are
 that machine's own run-to-run noise, which the 1 ms does not allow for (docs/ros_graph.md)."""
 
 from __future__ import annotations
@@ -74,6 +74,7 @@ def _finish(ros_procs, label: str, proc, out) -> tuple[dict, dict]:
     assert rc == 0, f"{label}: exit status {rc}\n{stdout}\n{stderr}"
     s = json.loads((out / "summary.json").read_text())
     assert s["ros"]["status"] == "completed" and s["simulated_s"] == pytest.approx(DURATION_S)
+    assert not socket_path(out).exists(), "the cyber link left its control socket behind"
     return s, json.loads((out / "nodes" / "cyber_link.json").read_text())
 
 
