@@ -1,12 +1,15 @@
 """`mgncs inject` does not disturb the run it changes (issue 10): a realtime x1 run with 10 `mgncs inject --run`
-calls, accepted and refused, spread over the run, has the same excess-delay p99 as the same run without them,
-within 1 ms. The excess is achieved - configured delay of each setpoint (the summary's ``excess_delay_s``), so an
-accepted injection that changes the configured delay does not show in it; only a disturbance of the graph does.
+calls, accepted and refused, spread over the run, beside the same run without them (at the same time, so that a
+stall of the machine hits both). The excess is achieved - configured delay of each setpoint (the summary's
+``excess_delay_s``), so an accepted injection that changes the configured delay does not show in it; only a
+disturbance of the graph does.
 
-With the calls through DDS (`mgncs inject --domain-id`: a new participant joins and leaves the domain each time)
-this test measured p99 4.01 -> 26.90 ms and 4.03 -> 31.04 ms. Through the control socket it passed 8 of 14 runs on a
-shared 2-core VM: the failures (-2.33 to +6.00 ms, 3 of 6 with the run without injections as the worse one) are
-that machine's own run-to-run noise, which the 1 ms does not allow for (docs/ros_graph.md)."""
+Asserted per call: no command in flight during a call is later than the run without injections lets its own
+commands be at that time, plus 1 ms. Printed: both runs' whole-run p99. With the calls through DDS (`mgncs inject
+--domain-id`: a new participant joins and leaves the domain each time) the whole-run p99 went 4.01 -> 26.90 ms and
+4.03 -> 31.04 ms; through the control socket the two p99 were within 1 ms in 8 of 14 paired runs on a shared 2-core
+VM, the others differing by -2.33 to +6.00 ms at samples away from any call, 3 of 6 with the run without
+injections the worse one: that machine's own run-to-run noise (docs/ros_graph.md)."""
 
 from __future__ import annotations
 
@@ -14,9 +17,11 @@ import json
 import subprocess
 import time
 
+import numpy as np
 import pytest
 import yaml
 
+from analysis.graph_results import load_trajectory
 from microgrid_graph.control_socket import ControlClient, ControlError, socket_path
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -92,6 +97,12 @@ def _wait_sim_time(ros_procs, runs: dict, due: float, t_end: float) -> float:
         time.sleep(0.05 if all(t is not None and t > due - 0.5 for t in now.values()) else 0.2)
 
 
+def _excess(run_dir) -> np.ndarray:
+    """(sampled time, achieved - configured delay) of every applied setpoint of a run."""
+    ap = load_trajectory(run_dir, thin=False)["applied"]
+    return np.column_stack([ap[:, 2], ap[:, 4] - ap[:, 2] - ap[:, 5]])
+
+
 def test_inject_leaves_excess_delay_p99_unchanged(ros_env, ros_procs, tmp_path, capsys):
     # The two runs go at the same time (the one without injections in a domain of its own, chosen by the
     # launcher): a stall of this shared VM then hits both (run after run, the p99 of the same run without
@@ -129,10 +140,27 @@ def test_inject_leaves_excess_delay_p99_unchanged(ros_env, ros_procs, tmp_path, 
     assert "injection_until_s" in link["injections"][1]["set"]
     ex0, ex1 = base["ros"]["excess_delay_s"], run["ros"]["excess_delay_s"]
     assert min(ex0["count"], ex1["count"]) > 150
+    # Per call: the commands in flight while it ran (sampled from one period plus the largest delay before it
+    # started until it returned) are no later than the run without injections, at the same time, lets its own
+    # commands be: its p99, or its worst excess within 2 s of that time (the runs go together, so a stall of the
+    # machine hits both), plus 1 ms. The DDS path delayed every command of a sample set by 0.14-0.28 s here.
+    e_with, e_without = _excess(runs["with"][1]), _excess(runs["without"][1])
+    worst = []
+    for args, _, _, _, _, t_req, t_back in calls:
+        t_back = t_req + 1.0 if t_back is None else t_back
+        a, b = t_req - h_s - 0.45, t_back
+        inside = e_with[(e_with[:, 0] >= a) & (e_with[:, 0] <= b), 1]
+        near = e_without[(e_without[:, 0] >= a - 2.0) & (e_without[:, 0] <= b + 2.0), 1]
+        limit = max(ex0["p99"], near.max(initial=0.0)) + TOLERANCE_S
+        worst.append((inside.max(initial=0.0), limit))
+        assert inside.size >= 3, (args, a, b)
+        assert inside.max() <= limit, (f"{args}: a command in flight during the call was {inside.max() * 1e3:.2f} ms "
+                                       f"late (limit {limit * 1e3:.2f} ms)")
     with capsys.disabled():
         print(f"\n[inject undisturbed] realtime x1 {DURATION_S:g} s, excess delay over {ex1['count']} setpoints: "
               f"without injects p50 {ex0['p50'] * 1e3:.2f} p99 {ex0['p99'] * 1e3:.2f} max {ex0['max'] * 1e3:.2f} ms; "
               f"with {len(calls)} `mgncs inject --run` ({len(accepted)} accepted) p50 {ex1['p50'] * 1e3:.2f} p99 "
               f"{ex1['p99'] * 1e3:.2f} max {ex1['max'] * 1e3:.2f} ms; p99 difference "
               f"{(ex1['p99'] - ex0['p99']) * 1e3:+.2f} ms")
-    assert abs(ex1["p99"] - ex0["p99"]) <= TOLERANCE_S, (ex0, ex1)
+        print("[inject undisturbed] worst excess in flight during each call / limit (ms): "
+              + ", ".join(f"{w * 1e3:.2f}/{lim * 1e3:.2f}" for w, lim in worst))
