@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
@@ -170,6 +171,7 @@ class DescriptorOperator(scipy.sparse.linalg.LinearOperator):
         self.Fx = scipy.sparse.csr_array(Fx, dtype=float)
         self.Fy = scipy.sparse.csr_array(Fy, dtype=float)
         self.Gx = scipy.sparse.csr_array(Gx, dtype=float)
+        self.Gy = None if Gy is None else scipy.sparse.csc_array(Gy, dtype=float)
         if lu is None:
             if Gy is None:
                 raise ValueError("give Gy or its factorisation lu")
@@ -333,6 +335,133 @@ def _operator_diag_and_norm(A, B) -> tuple[float, float]:
 
 
 # ----------------------------------------------------------------------------------------------
+# the action of e^{Mt} by shift-and-invert (rational) Krylov: one sparse LU per h
+# ----------------------------------------------------------------------------------------------
+
+
+class ShiftInvertExpm:
+    """v ↦ e^{Mt} v, M = [[A, B], [0, 0]] (the Van Loan generator), for 0 ≤ t ≤ t_max, by the shift-and-invert
+    Krylov method of van den Eshof & Hochbruck (2006, SIAM J. Sci. Comput. 27, 1438): Arnoldi on
+    (I − γM)⁻¹ gives V_k, H_k, and e^{Mt} v ≈ ‖v‖ V_k exp((t/γ)(I − H_k⁻¹)) e₁. Its convergence depends on γ
+    and t/γ, not on ‖M‖, so a stiff A (‖A‖₁ ≈ 1,200 on the networked microgrids, where the Taylor method of
+    expm_multiply needs ~150 products per piece) costs ~15-30 Arnoldi steps (each a refined solve: 2 solves).
+    scipy has no rational Krylov exponential (expm_multiply is polynomial), hence this hand-written one.
+
+    (I − γM)⁻¹ [a; b] = [(I − γA)⁻¹ (a + γ B b); b], and (I − γA) is factored once:
+    * A a `DescriptorOperator` (A = Fx − Fy Gy⁻¹ Gx − U Wᵀ): one SuperLU of [[I − γFx, −γFy], [Gx, Gy]] (sparse,
+      the Kron reduction never formed) and the rank-k term by Sherman–Morrison–Woodbury;
+    * A a sparse matrix: one SuperLU of I − γA.
+
+    Stopping rule: the 2-norm difference of two successive approximations below `tol` times the norm of the
+    latest one (the a-posteriori estimate of the paper's §4: the Krylov error decreases geometrically, so the
+    last change bounds it up to a factor close to one); `max_dim` without it raises RuntimeError, caught by the
+    caller, which then uses the Taylor method for that vector. `n_solves` counts the sparse solves.
+    """
+
+    def __init__(self, A, B=None, t_max: float = 1.0, *, gamma: float | None = None, tol: float = 1e-13,
+                 max_dim: int = 80):
+        if B is None:  # e^{At} alone
+            B = np.zeros((A.shape[0], 0))
+        self.n, self.m = A.shape[0], B.shape[1]
+        self.t_max = float(t_max)
+        # γ = t_max/20: measured on the networked microgrids (n = 1014, t = 0.43 s, tol 1e-13): 30 Arnoldi steps
+        # at γ = t/5, 25 at t/10, 24 at t/20; at t = 0.05 s 14 and 13 (t/10, t/20)
+        self.gamma = float(gamma) if gamma is not None else self.t_max / 20.0
+        self.tol, self.max_dim = float(tol), int(max_dim)
+        self.B = B.toarray() if scipy.sparse.issparse(B) else np.asarray(B, dtype=float)
+        self.A = A
+        self.n_solves = 0
+        g = self.gamma
+        if isinstance(A, DescriptorOperator):
+            ny = A.Gx.shape[0]
+            n = self.n
+            if A.Gy is None:  # SuperLU keeps no matrix: the operator must have been built from Gy
+                raise ValueError("ShiftInvertExpm needs the DescriptorOperator's Gy (built with Gy=, not lu=)")
+            K = scipy.sparse.block_array([[scipy.sparse.eye_array(n) - g * A.Fx, -g * A.Fy], [A.Gx, A.Gy]],
+                                         format="csc")
+            self._lu = scipy.sparse.linalg.splu(K)
+            self._ny = ny
+            self._solve0 = self._solve_descriptor
+            if A.U is not None:
+                SU = self._solve_descriptor(A.U)
+                self._U, self._W, self._SU = A.U, A.W, SU
+                self._cap = np.linalg.inv(np.eye(A.U.shape[1]) / g + A.W.T @ SU)
+            else:
+                self._U = None
+        else:
+            S = (scipy.sparse.eye_array(self.n) - g * scipy.sparse.csc_array(A)).tocsc()
+            self._lu = scipy.sparse.linalg.splu(S)
+            self._solve0 = lambda r: self._lu.solve(np.ascontiguousarray(r))
+            self._U = None
+
+    def _solve_descriptor(self, r):
+        r = np.asarray(r, dtype=float)
+        rhs = np.zeros((self.n + self._ny,) + r.shape[1:])
+        rhs[: self.n] = r
+        return self._lu.solve(rhs)[: self.n]
+
+    def _solve(self, r: np.ndarray) -> np.ndarray:
+        w = self._solve0(r)
+        if self._U is not None:
+            w = w - self._SU @ (self._cap @ (self._W.T @ w))
+        return w
+
+    def _shift_invert(self, z: np.ndarray) -> np.ndarray:
+        """(I − γM)⁻¹ z on [x; u], with one step of iterative refinement on I − γA."""
+        n = self.n
+        self.n_solves += 2
+        out = np.empty_like(z)
+        out[n:] = z[n:]
+        r = z[:n] + self.gamma * (self.B @ z[n:])
+        w = self._solve(r)
+        # The factor of the descriptor matrix is backward stable for that (badly scaled: condition ~5e7 on the
+        # networked microgrids) matrix, not for I − γA: alone it left errors of 3e-12 per solve and 6e-11 in
+        # e^{Mt}v (n = 1014). One refinement step with the residual from A's own matvec brings it to 1.4e-15.
+        w += self._solve(r - (w - self.gamma * (self.A @ w)))
+        out[:n] = w
+        return out
+
+    def __call__(self, v: np.ndarray, t: float) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        if t == 0.0:
+            return v.copy()
+        if t < 0 or t > self.t_max * (1 + 1e-12):
+            raise ValueError(f"t = {t!r} outside [0, {self.t_max!r}] of this factorisation")
+        beta = float(np.linalg.norm(v))
+        if beta == 0.0:
+            return np.zeros_like(v)
+        kmax = self.max_dim
+        V = np.empty((kmax + 1, v.size))
+        H = np.zeros((kmax + 1, kmax))
+        V[0] = v / beta
+        prev = None
+        ratio = t / self.gamma
+        for j in range(kmax):
+            w = self._shift_invert(V[j])
+            # classical Gram-Schmidt twice (CGS2): two BLAS calls instead of j inner products
+            c = V[: j + 1] @ w
+            w -= c @ V[: j + 1]
+            c2 = V[: j + 1] @ w
+            w -= c2 @ V[: j + 1]
+            H[: j + 1, j] = c + c2
+            hn = float(np.linalg.norm(w))
+            H[j + 1, j] = hn
+            k = j + 1
+            breakdown = hn <= 1e-14 * float(np.abs(H[: k, j]).sum())
+            if k >= 3 or breakdown:
+                Hk = H[:k, :k]
+                Ak = ratio * (np.eye(k) - np.linalg.inv(Hk))
+                y = beta * (V[:k].T @ scipy.linalg.expm(Ak)[:, 0])
+                if breakdown:
+                    return y
+                if prev is not None and np.linalg.norm(y - prev) <= self.tol * np.linalg.norm(y):
+                    return y
+                prev = y
+            V[k] = w / hn
+        raise RuntimeError(f"shift-and-invert Krylov exponential did not converge in {kmax} steps")
+
+
+# ----------------------------------------------------------------------------------------------
 # the evaluator
 # ----------------------------------------------------------------------------------------------
 
@@ -368,7 +497,8 @@ class MatrixFreeEvaluator:
 
     def __init__(self, A, B, C=None, K=None, controller: Sequence | Callable | None = None, *,
                  dense_below: int = DENSE_BELOW, k: int = 6, ncv: int | None = None, tol: float = 0.0,
-                 maxiter: int | None = None, name: str | None = None):
+                 maxiter: int | None = None, name: str | None = None, expm: str = "auto",
+                 expm_tol: float = 1e-13):
         self._A_is_op = isinstance(A, scipy.sparse.linalg.LinearOperator)
         if not self._A_is_op:
             A = _matrix("A", A, sparse_ok=True)
@@ -403,6 +533,16 @@ class MatrixFreeEvaluator:
         self.method = "dense" if n < self.dense_below else "matrix-free"
         self._dense: NcsEvaluator | None = None
         self._expm: _ExpmAction | None = None
+        if expm not in ("auto", "shift-invert", "taylor"):
+            raise ValueError(f"expm must be 'auto', 'shift-invert' or 'taylor' (got {expm!r})")
+        sai_ok = isinstance(A, DescriptorOperator) or not self._A_is_op
+        if expm == "shift-invert" and not sai_ok:
+            raise ValueError("expm='shift-invert' needs A as a sparse matrix or a DescriptorOperator")
+        self.expm = "shift-invert" if expm == "auto" and sai_ok else ("taylor" if expm == "auto" else expm)
+        self.expm_tol = float(expm_tol)
+        self._sai_cache: dict[float, ShiftInvertExpm] = {}
+        self._thin_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self.n_expm_fallbacks = 0  # shift-and-invert runs that did not converge (the Taylor method was used)
 
     # -- controller blocks -----------------------------------------------------------------------
 
@@ -505,9 +645,84 @@ class MatrixFreeEvaluator:
         h, tau = _h_tau(h_s, tau_s)
         return self.n + self._n_xi(h) + split_delay(h, tau)[0] * self.m
 
-    def operator(self, h_s: float, tau_s: float) -> scipy.sparse.linalg.LinearOperator:
-        """The lifted map at (h, τ) as a real LinearOperator on [x; ξ; u_{k−1}; …; u_{k−d}]."""
+    def _sai(self, h: float) -> ShiftInvertExpm:
+        hit = self._sai_cache.get(h)
+        if hit is None:
+            if len(self._sai_cache) >= 2:  # one boundary task walks one h: keep little
+                self._sai_cache.clear()
+            A = self.A if self._A_is_op else scipy.sparse.csc_array(self.A)
+            hit = self._sai_cache[h] = ShiftInvertExpm(A, None, h, tol=self.expm_tol)
+        return hit
+
+    def _thin(self, h: float, tp: float) -> tuple[np.ndarray, np.ndarray]:
+        """(G_old, G_new), n × m: x_{k+1} = e^{Ah} x_k + G_old u_old + G_new u_new, G_new = Γ(h − τ′) and
+        G_old = e^{A(h − τ′)} Γ(τ′), by the Taylor action on the m columns at once (accurate to rounding; once
+        per (h, τ′), so the applications of the map need one exponential each instead of two)."""
+        key = (h, tp)
+        hit = self._thin_cache.get(key)
+        if hit is not None:
+            return hit
+        n, m = self.n, self.m
+        act = self._action()
+        t_old, t_new = tp, h - tp
+        Z = np.zeros((n + m, m))
+        Z[n:] = np.eye(m)
+        G_new = np.asarray(act(Z, t_new))[:n]
+        if t_old == 0.0:
+            G_old = np.zeros((n, m))
+        else:
+            W = np.zeros((n + m, m))
+            W[:n] = np.asarray(act(Z, t_old))[:n]
+            G_old = np.asarray(act(W, t_new))[:n]
+        self._thin_cache.clear()
+        self._thin_cache[key] = hit = (np.ascontiguousarray(G_old), np.ascontiguousarray(G_new))
+        return hit
+
+    def operator(self, h_s: float, tau_s: float, expm: str | None = None) -> scipy.sparse.linalg.LinearOperator:
+        """The lifted map at (h, τ) as a real LinearOperator on [x; ξ; u_{k−1}; …; u_{k−d}].
+
+        expm "shift-invert": one rational Krylov e^{Ah}x per application plus the thin input terms of `_thin`;
+        "taylor": the two pieces [0, τ′), [τ′, h) by expm_multiply's Taylor method (default: the evaluator's)."""
         h, tau = _h_tau(h_s, tau_s)
+        if (expm or self.expm) == "shift-invert":
+            return self._operator_sai(h, tau)
+        return self._operator_taylor(h, tau)
+
+    def _operator_sai(self, h: float, tau: float) -> scipy.sparse.linalg.LinearOperator:
+        d, tp = split_delay(h, tau)
+        Dc, Cc, Ac, Bc = self._ctrl(h)
+        n, m, q = self.n, self.m, Ac.shape[0]
+        N = n + q + d * m
+        C = self.C
+        sai = self._sai(h)
+        G_old, G_new = self._thin(h, tp)
+
+        def expAh(x):
+            try:
+                return sai(x, h)
+            except RuntimeError:
+                self.n_expm_fallbacks += 1
+                return np.asarray(self._action()(np.concatenate([x, np.zeros(m)]), h))[:n]
+
+        def matvec(z):
+            z = np.asarray(z, dtype=float).ravel()
+            self.n_applications += 1
+            x, xi = z[:n], z[n : n + q]
+            us = z[n + q :].reshape(d, m)  # us[i] = u_{k−1−i}
+            y_meas = x if C is None else C @ x
+            u_new = Dc @ y_meas + Cc @ xi
+            old, new = (us[0], u_new) if d == 1 else (us[d - 1], us[d - 2])
+            out = np.empty(N)
+            out[:n] = expAh(x) + G_old @ old + G_new @ new
+            if q:
+                out[n : n + q] = Ac @ xi + Bc @ y_meas
+            out[n + q : n + q + m] = u_new
+            out[n + q + m :] = us[: d - 1].ravel()
+            return out
+
+        return scipy.sparse.linalg.LinearOperator((N, N), matvec=matvec, dtype=float)
+
+    def _operator_taylor(self, h: float, tau: float) -> scipy.sparse.linalg.LinearOperator:
         d, tp = split_delay(h, tau)
         Dc, Cc, Ac, Bc = self._ctrl(h)
         n, m, q = self.n, self.m, Ac.shape[0]
@@ -573,7 +788,10 @@ class MatrixFreeEvaluator:
         i = _pick(w)
         lam = complex(w[i])
         v = V[:, i] / np.linalg.norm(V[:, i])
-        Pv = op.matvec(v.real) + 1j * op.matvec(v.imag) if np.iscomplexobj(v) else op.matvec(v)
+        # the certificate applies the map by the Taylor method (accurate to rounding), not by the shift-and-invert
+        # approximation ARPACK worked with: it also bounds that approximation's error
+        cert = self._operator_taylor(h, tau) if self.expm == "shift-invert" else op
+        Pv = cert.matvec(v.real) + 1j * cert.matvec(v.imag) if np.iscomplexobj(v) else cert.matvec(v)
         res = float(np.linalg.norm(Pv - lam * v))
         return RhoDetails(abs(lam), lam, v, res, self.n_applications - start, "matrix-free", N)
 
