@@ -50,11 +50,14 @@ class LargeNcs:
         return _stacked_controller(self._params, self.net.M, h_s)
 
     def evaluator(self, dense_below: int = LARGE_DENSE_BELOW, **kw) -> MatrixFreeEvaluator:
-        """ARPACK defaults for these plants: k = 6 in a Krylov space of 80 at tol 1e-10. The M copies put
+        """ARPACK defaults for these plants: k = 6 in a Krylov space of 160 at tol 1e-10. The M copies put
         clusters of nearly equal eigenvalues at the top of the spectrum; measured at M = 29 (n = 1014),
         (0.2 s, 0.1 s): ncv 30, tol 0 (the matrix_free default) 1734 applications; ncv 80, tol 1e-10: 950,
-        ρ within 1.2e-14 of the dense value (residual 2.4e-14); k = 1 (ncv 60) 448 but ρ off by 5.7e-9."""
-        kw.setdefault("ncv", 80)
+        ρ within 1.2e-14 of the dense value (residual 2.4e-14); k = 1 (ncv 60) 448 but ρ off by 5.7e-9.
+        ARPACK on the dense lifted matrix (same seeded start) at (0.43, 0.31), (0.2, 0.1), (0.1, 0.15) s:
+        ncv 80: 1162, 1310, 2179 applications; ncv 160: 770, 772, 1836; ncv 240: 5677, 923, 1400; k = 12 with
+        ncv 160: 878, 886, 1609; all within 1.2e-13 of the dense ρ."""
+        kw.setdefault("ncv", 160)
         kw.setdefault("tol", 1e-10)
         return MatrixFreeEvaluator(self.A, self.B, self.C, controller=self.controller, dense_below=dense_below,
                                    name=self.name, **kw)

@@ -356,6 +356,9 @@ class ShiftInvertExpm:
     latest one (the a-posteriori estimate of the paper's §4: the Krylov error decreases geometrically, so the
     last change bounds it up to a factor close to one); `max_dim` without it raises RuntimeError, caught by the
     caller, which then uses the Taylor method for that vector. `n_solves` counts the sparse solves.
+    The evaluator uses it at t = t_max only. With γ fixed, a t well below t_max needs more steps, not fewer: on
+    the stiff test matrix of test_matrix_free (‖A‖₁ = 1e4, t_max = 0.5) 50 steps at t = 0.5 and 0.2, 75 at
+    0.05 and more than 80 at 0.013.
     """
 
     def __init__(self, A, B=None, t_max: float = 1.0, *, gamma: float | None = None, tol: float = 1e-13,

@@ -201,3 +201,95 @@ def test_public_expm_multiply_fallback_gives_the_same_rho(monkeypatch):
     monkeypatch.setattr(mfm, "_fragment_3_1", None)  # as if scipy's internals were absent
     slow = MatrixFreeEvaluator(A, B, C, K=K, dense_below=0).rho(0.3, 0.45)
     assert abs(fast - slow) <= RTOL * fast
+
+
+# ----------------------------------------------------------------------------------------------
+# the shift-and-invert Krylov exponential (one LU per h) against scipy.linalg.expm
+# ----------------------------------------------------------------------------------------------
+
+SAI_RTOL = 1e-11  # claimed in docs/ncs.md for expm_tol = 1e-13 (measured ≤ 4e-14 on the networked microgrids)
+
+
+def stiff_sparse(rng, n: int):
+    """Sparse, non-normal, stable and stiff: real modes −1e4 .. −0.1, 20 lightly damped pairs up to ±20j."""
+    diag = -np.logspace(-1, 4, n)
+    A = sp.diags_array(diag).tolil()
+    for i in range(0, 40, 2):  # 20 lightly damped pairs
+        w = rng.uniform(2.0, 20.0)
+        A[i, i] = A[i + 1, i + 1] = -rng.uniform(0.1, 2.0)
+        A[i, i + 1], A[i + 1, i] = w, -w
+    # strictly upper-triangular coupling beyond the 2 × 2 blocks: non-normal, the eigenvalues stay those above
+    R = sp.triu(sp.random_array((n, n), density=4.0 / n, rng=rng, data_sampler=rng.standard_normal), k=2) * 20.0
+    return (A.tocsr() + R).tocsr()
+
+
+def test_shift_invert_exponential_against_expm_on_a_stiff_sparse_matrix():
+    import scipy.linalg
+
+    from analysis.matrix_free import ShiftInvertExpm
+
+    rng = np.random.default_rng(21)
+    n, m = 300, 3
+    A = stiff_sparse(rng, n)
+    B = rng.standard_normal((n, m))
+    assert abs(A).sum(axis=0).max() > 1e4  # stiff: the Taylor method would need thousands of products at t = 0.5
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = A.toarray(), B
+    sai = ShiftInvertExpm(A, B, 0.5)
+    plain = ShiftInvertExpm(A, None, 0.5)
+    for t in (0.5, 0.2):  # t = t_max (as the evaluator uses it) and below
+        v = rng.standard_normal(n + m)
+        want = scipy.linalg.expm(aug * t) @ v
+        got = sai(v, t)
+        assert np.linalg.norm(got - want) <= SAI_RTOL * np.linalg.norm(want), t
+        want_x = scipy.linalg.expm(A.toarray() * t) @ v[:n]
+        assert np.linalg.norm(plain(v[:n], t) - want_x) <= SAI_RTOL * np.linalg.norm(want_x), t
+    # Arnoldi steps per action (each two solves): 50 here, where the Taylor method needs ‖tA‖₁ ≈ 5,000 products
+    assert sai.n_solves / 2 / 2 <= 60
+    with pytest.raises(ValueError, match="outside"):
+        sai(v, 0.6)
+    np.testing.assert_array_equal(sai(v, 0.0), v)
+
+
+def test_shift_invert_exponential_on_a_descriptor_operator():
+    import scipy.linalg
+
+    from analysis.matrix_free import DescriptorOperator, ShiftInvertExpm
+
+    rng = np.random.default_rng(22)
+    n, ny, m = 60, 30, 2
+    Fx = sp.random_array((n, n), density=0.1, rng=rng, data_sampler=rng.standard_normal) * 30 - 50 * sp.eye_array(n)
+    Fy = sp.random_array((n, ny), density=0.1, rng=rng, data_sampler=rng.standard_normal) * 10
+    Gx = sp.random_array((ny, n), density=0.1, rng=rng, data_sampler=rng.standard_normal) * 10
+    Gy = sp.random_array((ny, ny), density=0.1, rng=rng) * 100 + 1e3 * sp.eye_array(ny)  # badly scaled, as a network
+    U, W = rng.standard_normal((n, 1)), rng.standard_normal((n, 1))
+    op = DescriptorOperator(Fx, Fy, Gx, Gy, low_rank=(U, W))
+    Ad = op.toarray()
+    B = rng.standard_normal((n, m))
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = Ad, B
+    sai = ShiftInvertExpm(op, B, 0.4)
+    for t in (0.4, 0.1):
+        v = rng.standard_normal(n + m)
+        want = scipy.linalg.expm(aug * t) @ v
+        assert np.linalg.norm(sai(v, t) - want) <= SAI_RTOL * np.linalg.norm(want), t
+    with pytest.raises(ValueError, match="Gy"):
+        ShiftInvertExpm(DescriptorOperator(Fx, Fy, Gx, lu=op.lu), B, 0.4)
+
+
+def test_shift_invert_and_taylor_maps_give_the_same_rho():
+    rng = np.random.default_rng(23)
+    A, B, C = sparse_plant(rng, 120, 2, 3)
+    ctl = dynamic_controller(rng, 2, 3)
+    sai = MatrixFreeEvaluator(A, B, C, controller=ctl, dense_below=0)
+    tay = MatrixFreeEvaluator(A, B, C, controller=ctl, dense_below=0, expm="taylor")
+    assert sai.expm == "shift-invert" and tay.expm == "taylor"
+    ref = NcsEvaluator(A.toarray(), B, C.toarray(), controller=ctl, threads=1)
+    for h, tau in ((0.3, 0.0), (0.3, 0.3), (0.25, 0.6)):
+        a, b = sai.rho_details(h, tau), tay.rho_details(h, tau)
+        want = ref.rho(h, tau)
+        assert abs(a.rho - want) <= RTOL * want and abs(b.rho - want) <= RTOL * want
+        assert a.residual <= 1e-10  # the certificate applies the map by the Taylor method
+    assert sai.n_expm_fallbacks == 0
+    with pytest.raises(ValueError, match="expm"):
+        MatrixFreeEvaluator(A, B, C, controller=ctl, expm="pade")
