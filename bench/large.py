@@ -1,9 +1,11 @@
 """Benchmark: networked microgrids at n ≈ 1,000 .. 10,000 states (issue 13) — the matrix-free spectral radius
-(ARPACK + expm_multiply on the sparse descriptor model) against the dense evaluator in the same run.
+(ARPACK + the shift-and-invert Krylov exponential on the sparse descriptor model) against the dense evaluator in the
+same run.
 
 Stages (each size in its own subprocess, so that its peak RSS is its own):
   scaling   — build the model (power flow, Jacobians, LU) and time one matrix-free evaluation at (0.43 s, 0.31 s)
-              at each n; the dense NcsEvaluator too where n <= --dense-max-n; ratio printed.
+              at each n (its set-up apart: the LU per h, the thin input terms per (h, τ); ms per application);
+              the dense NcsEvaluator too where n <= --dense-max-n; ratio printed.
   accuracy  — ρ matrix-free vs dense at --accuracy-points random (h, τ), h in [0.05, 0.6] s, τ in [0, 1.5 h]
               (so τ > h at a third of them): max relative difference (target 1e-8).
   boundary  — `analysis.boundary.trace_boundary` at --boundary-h values of h in [0.05, 0.6] s on the matrix-free
@@ -14,7 +16,7 @@ default impedance and load spread).
 
 Usage: python bench/large.py [--stages scaling,accuracy,boundary] [--sizes 1000,2000,5000,10000]
        [--accuracy-sizes 1000,2000] [--accuracy-points 200] [--boundary-sizes 1000,10000] [--boundary-h 20]
-       [--dense-max-n 2100] [--workers N] [--quick] [--json FILE]
+       [--accuracy-time-limit S] [--dense-max-n 2100] [--workers N] [--quick] [--json FILE]
 --quick: scaling at 1000 and 2000, accuracy with 5 points at 1000, boundary at 1000 with 2 values of h.
 """
 
@@ -65,12 +67,24 @@ def stage_scaling(n: int, dense_max_n: int) -> dict:
     mf = large.evaluator(dense_below=0)
     mf._action()  # exact trace and 1-norm of the operator (n columns, blockwise)
     t_build = time.perf_counter() - t0
-    out = {"n_target": n, "M": M, "n": large.model.n, "build_s": t_build, "norm1": mf._expm.norm1}
+    out = {"n_target": n, "M": M, "n": large.model.n, "build_s": t_build, "norm1": mf._expm.norm1,
+           "expm": mf.expm}
     v0 = np.random.default_rng(0).standard_normal(mf.lifted_size(*POINT))
     t0 = time.perf_counter()
+    if mf.expm == "shift-invert":  # the per-h and per-(h, τ) set-up, timed apart (rho_details reuses them)
+        from analysis.ncs import split_delay
+
+        sai = mf._sai(POINT[0])
+        t1 = time.perf_counter()
+        mf._thin(POINT[0], split_delay(*POINT)[1])
+        t2 = time.perf_counter()
+        out.update(sai_lu_s=t1 - t0, thin_s=t2 - t1)
     d = mf.rho_details(*POINT, v0=v0)
     out.update(mf_s=time.perf_counter() - t0, rho_mf=d.rho, residual=d.residual, applications=d.n_applications,
-               lifted=d.size, peak_rss_mb_mf=peak_rss_mb())
+               lifted=d.size, peak_rss_mb_mf=peak_rss_mb(), expm_fallbacks=mf.n_expm_fallbacks)
+    if mf.expm == "shift-invert":
+        out["sai_steps_per_application"] = sai.n_solves / 2 / max(1, d.n_applications - 1)
+        out["ms_per_application"] = 1e3 * (out["mf_s"] - out["sai_lu_s"] - out["thin_s"]) / d.n_applications
     if large.model.n <= dense_max_n:
         dense = large.evaluator(dense_below=10**9)
         t0 = time.perf_counter()
@@ -84,14 +98,17 @@ def stage_scaling(n: int, dense_max_n: int) -> dict:
     return out
 
 
-def stage_accuracy(n: int, points: int) -> dict:
+def stage_accuracy(n: int, points: int, time_limit_s: float | None = None) -> dict:
     large = _large(copies_for(n))
     mf, dense = large.evaluator(dense_below=0), large.evaluator(dense_below=10**9)
     rng = np.random.default_rng(13)
     hs = rng.uniform(0.05, 0.6, points)
     taus = hs * rng.uniform(0.0, 1.5, points)
     worst, rows, t_mf, t_dense = 0.0, [], 0.0, 0.0
+    t_start = time.perf_counter()
     for h, tau in zip(hs, taus, strict=True):
+        if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+            break  # the points are drawn up front, so a shorter run is a prefix of the full one
         t0 = time.perf_counter()
         d = mf.rho_details(h, tau, v0=np.random.default_rng(0).standard_normal(mf.lifted_size(h, tau)))
         t1 = time.perf_counter()
@@ -103,7 +120,11 @@ def stage_accuracy(n: int, points: int) -> dict:
         rows.append([float(h), float(tau), d.rho, r, rel, d.residual])
         print(f"  accuracy n={large.model.n}: h={h:.4f} tau={tau:.4f} rho_mf={d.rho:.12f} rho_dense={r:.12f} "
               f"rel={rel:.2e} res={d.residual:.1e} ({t1 - t0:.1f} s / {t2 - t1:.1f} s)", file=sys.stderr, flush=True)
-    return {"n": large.model.n, "points": points, "tau_above_h": int(np.sum(taus > hs)), "max_rel_diff": worst,
+    done = len(rows)
+    return {"n": large.model.n, "points": done, "points_asked": points,
+            "tau_above_h": int(np.sum(taus[:done] > hs[:done])), "max_rel_diff": worst,
+            "max_abs_diff": max((abs(r[2] - r[3]) for r in rows), default=None),
+            "max_residual": max((r[5] for r in rows), default=None),
             "mf_s": t_mf, "dense_s": t_dense, "rows": rows, "peak_rss_mb": peak_rss_mb()}
 
 
@@ -154,6 +175,8 @@ def main() -> int:
     ap.add_argument("--sizes", default="1000,2000,5000,10000")
     ap.add_argument("--accuracy-sizes", default="1000,2000")
     ap.add_argument("--accuracy-points", type=int, default=200)
+    ap.add_argument("--accuracy-time-limit", type=float, default=None,
+                    help="stop the accuracy stage after this many seconds per size (the points done are reported)")
     ap.add_argument("--boundary-sizes", default="1000,10000")
     ap.add_argument("--boundary-h", type=int, default=20)
     ap.add_argument("--dense-max-n", type=int, default=2100)
@@ -167,7 +190,7 @@ def main() -> int:
         if stage == "scaling":
             out = stage_scaling(int(n), args.dense_max_n)
         elif stage == "accuracy":
-            out = stage_accuracy(int(n), args.accuracy_points)
+            out = stage_accuracy(int(n), args.accuracy_points, args.accuracy_time_limit)
         else:
             out = stage_boundary(int(n), args.boundary_h, args.dense_max_n, args.workers)
         print(json.dumps(out, default=float))
@@ -180,6 +203,8 @@ def main() -> int:
     report = {"machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "stages": {}}
     common = ["--dense-max-n", str(args.dense_max_n), "--accuracy-points", str(args.accuracy_points),
               "--boundary-h", str(args.boundary_h)] + (["--workers", str(args.workers)] if args.workers else [])
+    if args.accuracy_time_limit is not None:
+        common += ["--accuracy-time-limit", str(args.accuracy_time_limit)]
     for stage in stages:
         report["stages"][stage] = []
         for n in (int(s) for s in sizes[stage].split(",") if s.strip()):

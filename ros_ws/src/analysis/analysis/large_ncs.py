@@ -58,6 +58,10 @@ class LargeNcs:
         ncv 80: 1162, 1310, 2179 applications; ncv 160: 770, 772, 1836; ncv 240: 5677, 923, 1400; k = 12 with
         ncv 160: 878, 886, 1609; all within 1.2e-13 of the dense ρ."""
         kw.setdefault("ncv", 160)
+        # the shift-and-invert exponential without its refinement step: measured at n = 1014, (0.43, 0.31) and
+        # (0.1, 0.15) s: ρ within 4.4e-15 and 4.9e-13 of the dense value, residual certificates 3.7e-10 and
+        # 3.2e-10 (1e-14 with it), 9.2 s and 12.5 s per evaluation against 14 s with it
+        kw.setdefault("expm_refine", False)
         kw.setdefault("tol", 1e-10)
         return MatrixFreeEvaluator(self.A, self.B, self.C, controller=self.controller, dense_below=dense_below,
                                    name=self.name, **kw)

@@ -356,13 +356,15 @@ class ShiftInvertExpm:
     latest one (the a-posteriori estimate of the paper's §4: the Krylov error decreases geometrically, so the
     last change bounds it up to a factor close to one); `max_dim` without it raises RuntimeError, caught by the
     caller, which then uses the Taylor method for that vector. `n_solves` counts the sparse solves.
+    refine=False skips the refinement step (half the solves): on the networked microgrids (n = 1014) e^{Ah}x
+    is then off by ~6e-11 relative, ρ by ≤ 5e-13 from the dense value and the certificate (Taylor) 3-4e-10.
     The evaluator uses it at t = t_max only. With γ fixed, a t well below t_max needs more steps, not fewer: on
     the stiff test matrix of test_matrix_free (‖A‖₁ = 1e4, t_max = 0.5) 50 steps at t = 0.5 and 0.2, 75 at
     0.05 and more than 80 at 0.013.
     """
 
     def __init__(self, A, B=None, t_max: float = 1.0, *, gamma: float | None = None, tol: float = 1e-13,
-                 max_dim: int = 80):
+                 max_dim: int = 80, refine: bool = True):
         if B is None:  # e^{At} alone
             B = np.zeros((A.shape[0], 0))
         self.n, self.m = A.shape[0], B.shape[1]
@@ -373,6 +375,7 @@ class ShiftInvertExpm:
         self.tol, self.max_dim = float(tol), int(max_dim)
         self.B = B.toarray() if scipy.sparse.issparse(B) else np.asarray(B, dtype=float)
         self.A = A
+        self.refine = bool(refine)
         self.n_solves = 0
         g = self.gamma
         if isinstance(A, DescriptorOperator):
@@ -412,11 +415,14 @@ class ShiftInvertExpm:
     def _shift_invert(self, z: np.ndarray) -> np.ndarray:
         """(I − γM)⁻¹ z on [x; u], with one step of iterative refinement on I − γA."""
         n = self.n
-        self.n_solves += 2
+        self.n_solves += 2 if self.refine else 1
         out = np.empty_like(z)
         out[n:] = z[n:]
         r = z[:n] + self.gamma * (self.B @ z[n:])
         w = self._solve(r)
+        if not self.refine:
+            out[:n] = w
+            return out
         # The factor of the descriptor matrix is backward stable for that (badly scaled: condition ~5e7 on the
         # networked microgrids) matrix, not for I − γA: alone it left errors of 3e-12 per solve and 6e-11 in
         # e^{Mt}v (n = 1014). One refinement step with the residual from A's own matvec brings it to 1.4e-15.
@@ -495,13 +501,20 @@ class MatrixFreeEvaluator:
         (real) and a pair at 0.98707, and k = 2 with ncv = 20 returned the pair. The residual certifies
         an eigenpair, not that it is the dominant one.
 
+    expm : how the applications integrate the plant: "shift-invert" (`ShiftInvertExpm`: e^{Ah}x by rational
+        Krylov, one sparse LU per h, and the thin input terms once per (h, τ)), "taylor" (expm_multiply on both
+        pieces of the period, every application) or "auto" (shift-invert when A is a sparse matrix or a
+        `DescriptorOperator`). expm_tol, expm_refine: `ShiftInvertExpm`'s tol and refine.
+        The residual certificate always applies the map by the Taylor method, so it also covers the error of
+        the shift-and-invert approximation.
+
     `n_applications` counts applications of the lifted map over the evaluator's life.
     """
 
     def __init__(self, A, B, C=None, K=None, controller: Sequence | Callable | None = None, *,
                  dense_below: int = DENSE_BELOW, k: int = 6, ncv: int | None = None, tol: float = 0.0,
                  maxiter: int | None = None, name: str | None = None, expm: str = "auto",
-                 expm_tol: float = 1e-13):
+                 expm_tol: float = 1e-13, expm_refine: bool = True):
         self._A_is_op = isinstance(A, scipy.sparse.linalg.LinearOperator)
         if not self._A_is_op:
             A = _matrix("A", A, sparse_ok=True)
@@ -542,7 +555,7 @@ class MatrixFreeEvaluator:
         if expm == "shift-invert" and not sai_ok:
             raise ValueError("expm='shift-invert' needs A as a sparse matrix or a DescriptorOperator")
         self.expm = "shift-invert" if expm == "auto" and sai_ok else ("taylor" if expm == "auto" else expm)
-        self.expm_tol = float(expm_tol)
+        self.expm_tol, self.expm_refine = float(expm_tol), bool(expm_refine)
         self._sai_cache: dict[float, ShiftInvertExpm] = {}
         self._thin_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
         self.n_expm_fallbacks = 0  # shift-and-invert runs that did not converge (the Taylor method was used)
@@ -654,7 +667,7 @@ class MatrixFreeEvaluator:
             if len(self._sai_cache) >= 2:  # one boundary task walks one h: keep little
                 self._sai_cache.clear()
             A = self.A if self._A_is_op else scipy.sparse.csc_array(self.A)
-            hit = self._sai_cache[h] = ShiftInvertExpm(A, None, h, tol=self.expm_tol)
+            hit = self._sai_cache[h] = ShiftInvertExpm(A, None, h, tol=self.expm_tol, refine=self.expm_refine)
         return hit
 
     def _thin(self, h: float, tp: float) -> tuple[np.ndarray, np.ndarray]:

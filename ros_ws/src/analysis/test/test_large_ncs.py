@@ -133,7 +133,7 @@ def test_matrix_free_networked_against_dense():
         d = mf.rho_details(h, tau)
         r = dense.rho(h, tau)
         assert abs(d.rho - r) <= 1e-8 * r
-        assert d.residual < 1e-10
+        assert d.residual < 1e-9  # large_ncs: shift-and-invert without refinement (docs/ncs.md)
 
 
 def _builtin_region_rows(builtin, hs, tol):
