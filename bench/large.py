@@ -83,7 +83,9 @@ def stage_scaling(n: int, dense_max_n: int) -> dict:
     out.update(mf_s=time.perf_counter() - t0, rho_mf=d.rho, residual=d.residual, applications=d.n_applications,
                lifted=d.size, peak_rss_mb_mf=peak_rss_mb(), expm_fallbacks=mf.n_expm_fallbacks)
     if mf.expm == "shift-invert":
-        out["sai_steps_per_application"] = sai.n_solves / 2 / max(1, d.n_applications - 1)
+        # one application of the map is one exponential (the certificate's, by the Taylor method, excluded)
+        out["sai_solves"] = sai.n_solves
+        out["sai_steps_per_application"] = sai.n_solves / (2 if sai.refine else 1) / max(1, d.n_applications - 1)
         out["ms_per_application"] = 1e3 * (out["mf_s"] - out["sai_lu_s"] - out["thin_s"]) / d.n_applications
     if large.model.n <= dense_max_n:
         dense = large.evaluator(dense_below=10**9)

@@ -358,19 +358,23 @@ class ShiftInvertExpm:
     caller, which then uses the Taylor method for that vector. `n_solves` counts the sparse solves.
     refine=False skips the refinement step (half the solves): on the networked microgrids (n = 1014) e^{Ah}x
     is then off by ~6e-11 relative, ρ by ≤ 5e-13 from the dense value and the certificate (Taylor) 3-4e-10.
-    The evaluator uses it at t = t_max only. With γ fixed, a t well below t_max needs more steps, not fewer: on
-    the stiff test matrix of test_matrix_free (‖A‖₁ = 1e4, t_max = 0.5) 50 steps at t = 0.5 and 0.2, 75 at
-    0.05 and more than 80 at 0.013.
+    The evaluator uses it at t = t_max only. With γ fixed, a t well below t_max can need more steps, not fewer:
+    on the stiff test matrix of test_matrix_free (‖A‖₁ = 1e4, t_max = 0.5; tol 1e-13, checks every step) 50
+    steps at t = 0.5 and 0.2, 75 at 0.05 and more than 80 at 0.013. With the defaults (tol 1e-12, checks every
+    second step): 42 and 46 steps at t = 0.5 and 0.2, errors 2.7e-13 and 3.1e-13 against scipy.linalg.expm;
+    networked microgrids n = 1014, t_max = 0.43 s: 24 steps at t = 0.43 s, 22 at 0.2 and 0.05 s, errors
+    ≤ 2e-14 (with refinement).
     """
 
-    def __init__(self, A, B=None, t_max: float = 1.0, *, gamma: float | None = None, tol: float = 1e-13,
+    def __init__(self, A, B=None, t_max: float = 1.0, *, gamma: float | None = None, tol: float = 1e-12,
                  max_dim: int = 80, refine: bool = True):
         if B is None:  # e^{At} alone
             B = np.zeros((A.shape[0], 0))
         self.n, self.m = A.shape[0], B.shape[1]
         self.t_max = float(t_max)
-        # γ = t_max/20: measured on the networked microgrids (n = 1014, t = 0.43 s, tol 1e-13): 30 Arnoldi steps
-        # at γ = t/5, 25 at t/10, 24 at t/20; at t = 0.05 s 14 and 13 (t/10, t/20)
+        # γ = t_max/20: measured on the networked microgrids (n = 1014, t = t_max = 0.43 s, tol 1e-13, checks
+        # every step): 42 Arnoldi steps at γ = t/5, 30 at t/10, 24 at t/20 without refinement; with it 30, 24
+        # (t/10, t/20)
         self.gamma = float(gamma) if gamma is not None else self.t_max / 20.0
         self.tol, self.max_dim = float(tol), int(max_dim)
         self.B = B.toarray() if scipy.sparse.issparse(B) else np.asarray(B, dtype=float)
@@ -457,15 +461,16 @@ class ShiftInvertExpm:
             H[j + 1, j] = hn
             k = j + 1
             breakdown = hn <= 1e-14 * float(np.abs(H[: k, j]).sum())
-            if k >= 3 or breakdown:
+            # the check every second step from k = 4: the small expm and inverse cost about one sparse solve
+            if (k >= 4 and k % 2 == 0) or breakdown:
                 Hk = H[:k, :k]
-                Ak = ratio * (np.eye(k) - np.linalg.inv(Hk))
-                y = beta * (V[:k].T @ scipy.linalg.expm(Ak)[:, 0])
-                if breakdown:
-                    return y
-                if prev is not None and np.linalg.norm(y - prev) <= self.tol * np.linalg.norm(y):
-                    return y
-                prev = y
+                c = scipy.linalg.expm(ratio * (np.eye(k) - np.linalg.inv(Hk)))[:, 0]
+                # V has orthonormal rows, so the change of the approximation is the change of its coefficients
+                done = breakdown or (prev is not None and np.linalg.norm(c[: prev.size] - prev) ** 2
+                                     + np.linalg.norm(c[prev.size:]) ** 2 <= (self.tol * np.linalg.norm(c)) ** 2)
+                if done:
+                    return beta * (c @ V[:k])
+                prev = c
             V[k] = w / hn
         raise RuntimeError(f"shift-and-invert Krylov exponential did not converge in {kmax} steps")
 
@@ -514,7 +519,7 @@ class MatrixFreeEvaluator:
     def __init__(self, A, B, C=None, K=None, controller: Sequence | Callable | None = None, *,
                  dense_below: int = DENSE_BELOW, k: int = 6, ncv: int | None = None, tol: float = 0.0,
                  maxiter: int | None = None, name: str | None = None, expm: str = "auto",
-                 expm_tol: float = 1e-13, expm_refine: bool = True):
+                 expm_tol: float = 1e-12, expm_refine: bool = True):
         self._A_is_op = isinstance(A, scipy.sparse.linalg.LinearOperator)
         if not self._A_is_op:
             A = _matrix("A", A, sparse_ok=True)

@@ -207,7 +207,7 @@ def test_public_expm_multiply_fallback_gives_the_same_rho(monkeypatch):
 # the shift-and-invert Krylov exponential (one LU per h) against scipy.linalg.expm
 # ----------------------------------------------------------------------------------------------
 
-SAI_RTOL = 1e-11  # claimed in docs/ncs.md for expm_tol = 1e-13 (measured ≤ 4e-14 on the networked microgrids)
+SAI_RTOL = 1e-11  # claimed in docs/ncs.md for the default tol 1e-12
 
 
 def stiff_sparse(rng, n: int):
