@@ -562,7 +562,7 @@ class MatrixFreeEvaluator:
         self.expm = "shift-invert" if expm == "auto" and sai_ok else ("taylor" if expm == "auto" else expm)
         self.expm_tol, self.expm_refine = float(expm_tol), bool(expm_refine)
         self._sai_cache: dict[float, ShiftInvertExpm] = {}
-        self._thin_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._thin_cache: dict[tuple, object] = {}  # Γ(h) of the current h, the thin terms of the current (h, τ)
         self.n_expm_fallbacks = 0  # shift-and-invert runs that did not converge (the Taylor method was used)
 
     # -- controller blocks -----------------------------------------------------------------------
@@ -675,27 +675,28 @@ class MatrixFreeEvaluator:
             hit = self._sai_cache[h] = ShiftInvertExpm(A, None, h, tol=self.expm_tol, refine=self.expm_refine)
         return hit
 
+    def _gamma_block(self, t: float) -> np.ndarray:
+        """Γ(t) = ∫₀ᵗ e^{As} ds B (n × m) by the Taylor action on the m columns at once (accurate to rounding)."""
+        n, m = self.n, self.m
+        Z = np.zeros((n + m, m))
+        Z[n:] = np.eye(m)
+        return np.asarray(self._action()(Z, t))[:n]
+
     def _thin(self, h: float, tp: float) -> tuple[np.ndarray, np.ndarray]:
         """(G_old, G_new), n × m: x_{k+1} = e^{Ah} x_k + G_old u_old + G_new u_new, G_new = Γ(h − τ′) and
-        G_old = e^{A(h − τ′)} Γ(τ′), by the Taylor action on the m columns at once (accurate to rounding; once
-        per (h, τ′), so the applications of the map need one exponential each instead of two)."""
+        G_old = e^{A(h − τ′)} Γ(τ′) = Γ(h) − Γ(h − τ′) (split the integral at h − τ′). Γ(h) once per h, Γ(h − τ′)
+        once per (h, τ′): the applications of the map need one exponential each instead of two."""
         key = (h, tp)
         hit = self._thin_cache.get(key)
         if hit is not None:
             return hit
-        n, m = self.n, self.m
-        act = self._action()
-        t_old, t_new = tp, h - tp
-        Z = np.zeros((n + m, m))
-        Z[n:] = np.eye(m)
-        G_new = np.asarray(act(Z, t_new))[:n]
-        if t_old == 0.0:
-            G_old = np.zeros((n, m))
-        else:
-            W = np.zeros((n + m, m))
-            W[:n] = np.asarray(act(Z, t_old))[:n]
-            G_old = np.asarray(act(W, t_new))[:n]
+        gh = self._thin_cache.get((h, "gamma_h"))
+        if gh is None:
+            gh = self._gamma_block(h)
+        G_new = gh if tp == 0.0 else self._gamma_block(h - tp)
+        G_old = gh - G_new  # absolute error ~ rounding of Γ(h): what the dense path's blocks carry too
         self._thin_cache.clear()
+        self._thin_cache[(h, "gamma_h")] = gh
         self._thin_cache[key] = hit = (np.ascontiguousarray(G_old), np.ascontiguousarray(G_new))
         return hit
 

@@ -293,3 +293,21 @@ def test_shift_invert_and_taylor_maps_give_the_same_rho():
     assert sai.n_expm_fallbacks == 0
     with pytest.raises(ValueError, match="expm"):
         MatrixFreeEvaluator(A, B, C, controller=ctl, expm="pade")
+
+
+def test_shift_invert_map_equals_the_dense_lifted_matrix():
+    """The operator itself (not only its ρ) against the dense lifted matrix, τ = 0, τ′ < h, τ = h and τ > h."""
+    from analysis.ncs import transition_matrix_dynamic
+
+    rng = np.random.default_rng(24)
+    A, B, C = sparse_plant(rng, 90, 2, 3)
+    mf = MatrixFreeEvaluator(A, B, C, controller=dynamic_controller(rng, 2, 3), dense_below=0)
+    for h, tau in ((0.3, 0.0), (0.3, 0.1), (0.3, 0.3), (0.3, 0.75)):
+        Kx, Kxi, Ac, BcC = mf._blocks(h)
+        M = transition_matrix_dynamic(A.toarray(), B, np.eye(90), Ac, BcC, Kxi, Kx, h, tau)
+        op = mf.operator(h, tau)
+        assert op.shape == M.shape
+        for _ in range(3):
+            z = rng.standard_normal(M.shape[0])
+            want = M @ z
+            assert np.linalg.norm(op @ z - want) <= 1e-11 * np.linalg.norm(want), (h, tau)
