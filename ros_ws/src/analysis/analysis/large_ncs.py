@@ -29,9 +29,10 @@ from sim_plant.networked import DescriptorModel, NetworkedMicrogrids, NetworkSpe
 from .matrix_free import DescriptorOperator, MatrixFreeEvaluator
 
 # Below this many states the dense evaluator is used: on these plants it was faster at every size where both
-# were measured (bench/large.py, (0.43 s, 0.31 s): n = 1014 dense 2.2 s against 53 s matrix-free, n = 1994 7.9 s
-# against 134 s), since ARPACK needs ~1,000-1,700 applications of the map on the clustered spectrum of M
-# similar copies, each ~300 sparse solves. Above it the dense path is not tried (n² memory, n³ time).
+# were measured (bench/large.py, (0.43 s, 0.31 s), with the shift-and-invert exponential: n = 1014 dense 1.4 s
+# against 9-28 s matrix-free, n = 1994 4.6 s against 22 s; with the Taylor one 53 s and 134 s), since ARPACK
+# needs ~900-1,400 applications of the map on the clustered spectrum of M similar copies, each ~24 sparse
+# solves. Above it the dense path is not tried (n² memory, n³ time).
 LARGE_DENSE_BELOW = 2100
 
 
