@@ -4,17 +4,20 @@
 matrix of docs/ncs.md, "Exact transition matrix": state z_k = [x_k; ξ_k; u_{k−1}; …; u_{k−d}],
 τ = (d−1)·h + τ′ with 0 < τ′ ≤ h, τ′ = 0 only for τ = 0) without forming any dense n × n matrix:
 
-* one application of the map integrates ẋ = Ax + Bu over the pieces of [kh, (k+1)h) on which the held
-  input is constant: [0, τ′) with the older input (u_{k−1} for d = 1, u_{k−d} otherwise), then
-  [τ′, h) with the newer one (u_k for d = 1, u_{k−d+1} otherwise). Each piece is the action of
-  e^{[[A, B], [0, 0]] t} on [x; u] = [e^{At}x + Γ(t)u; u] (Van Loan), computed by the Al-Mohy–Higham
-  truncated Taylor method of `scipy.sparse.linalg.expm_multiply` on the sparse augmented matrix;
-  its step parameters depend only on t, so they are computed once per (h, τ) and reused by every
-  application (scipy's internals when present, the public `expm_multiply` otherwise);
+* one application of the map integrates ẋ = Ax + Bu over [kh, (k+1)h), on which the held input is u_old
+  on [0, τ′) (u_{k−1} for d = 1, u_{k−d} otherwise) and u_new on [τ′, h) (u_k, resp. u_{k−d+1}):
+  x_{k+1} = e^{Ah}x_k + G_old u_old + G_new u_new. By default (`expm="shift-invert"`) e^{Ah}x is the
+  shift-and-invert Krylov action of `ShiftInvertExpm` (one sparse LU per h) and the thin n × m terms
+  G_new = Γ(h − τ′), G_old = Γ(h) − Γ(h − τ′) are computed once per (h, τ) by the Al-Mohy–Higham truncated
+  Taylor action of `scipy.sparse.linalg.expm_multiply` on the augmented [[A, B], [0, 0]] (Van Loan).
+  `expm="taylor"` instead integrates both pieces by that Taylor action in every application (its step
+  parameters depend only on t, so they are computed once per (h, τ): scipy's internals when present, the
+  public `expm_multiply` otherwise);
 * the controller part (u_k = Kx x_k + Kxi ξ_k, ξ_{k+1} = Ac ξ_k + BcC x_k, the input memory shifted by
   one) costs O((m + q)·n);
 * ARPACK (`scipy.sparse.linalg.eigs`, which="LM") on that `LinearOperator` finds the dominant
-  eigenvalues; every ρ comes with the residual ‖Φv − λv‖/‖v‖ of its eigenvector as a certificate.
+  eigenvalues; every ρ comes with the residual ‖Φv − λv‖/‖v‖ of its eigenvector as a certificate (the map
+  applied by the Taylor method there, so the certificate also covers the shift-and-invert approximation).
 
 Below `dense_below` states (default 200) it delegates to `NcsEvaluator`: for small n a dense modal form
 or expm of an (n + m)-square matrix and a LAPACK eigenvalue problem cost well under a millisecond, while
