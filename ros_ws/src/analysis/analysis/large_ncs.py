@@ -30,9 +30,10 @@ from sim_plant.networked import DescriptorModel, NetworkedMicrogrids, NetworkSpe
 from .matrix_free import DescriptorOperator, MatrixFreeEvaluator
 
 # Below this many states the dense evaluator is used: on these plants it was faster at every size where both
-# were measured (bench/large.py, (0.43 s, 0.31 s): n = 1014 dense 2.2 s against 53 s matrix-free, n = 1994 7.9 s
-# against 134 s), since ARPACK needs ~1,000-1,700 applications of the map on the clustered spectrum of M
-# similar copies, each ~300 sparse solves. Above it the dense path is not tried (n² memory, n³ time).
+# were measured (bench/large.py, (0.43 s, 0.31 s), with the shift-and-invert exponential: n = 1014 dense 1.4 s
+# against 9-28 s matrix-free, n = 1994 4.6 s against 22 s; with the Taylor one 53 s and 134 s), since ARPACK
+# needs ~900-1,400 applications of the map on the clustered spectrum of M similar copies, each ~24 sparse
+# solves. Above it the dense path is not tried (n² memory, n³ time).
 LARGE_DENSE_BELOW = 2100
 
 
@@ -51,11 +52,18 @@ class LargeNcs:
         return _stacked_controller(self._params, self.net.M, h_s)
 
     def evaluator(self, dense_below: int = LARGE_DENSE_BELOW, **kw) -> MatrixFreeEvaluator:
-        """ARPACK defaults for these plants: k = 6 in a Krylov space of 80 at tol 1e-10. The M copies put
+        """ARPACK defaults for these plants: k = 6 in a Krylov space of 160 at tol 1e-10. The M copies put
         clusters of nearly equal eigenvalues at the top of the spectrum; measured at M = 29 (n = 1014),
         (0.2 s, 0.1 s): ncv 30, tol 0 (the matrix_free default) 1734 applications; ncv 80, tol 1e-10: 950,
-        ρ within 1.2e-14 of the dense value (residual 2.4e-14); k = 1 (ncv 60) 448 but ρ off by 5.7e-9."""
-        kw.setdefault("ncv", 80)
+        ρ within 1.2e-14 of the dense value (residual 2.4e-14); k = 1 (ncv 60) 448 but ρ off by 5.7e-9.
+        ARPACK on the dense lifted matrix (same seeded start) at (0.43, 0.31), (0.2, 0.1), (0.1, 0.15) s:
+        ncv 80: 1162, 1310, 2179 applications; ncv 160: 770, 772, 1836; ncv 240: 5677, 923, 1400; k = 12 with
+        ncv 160: 878, 886, 1609; all within 1.2e-13 of the dense ρ."""
+        kw.setdefault("ncv", 160)
+        # the shift-and-invert exponential without its refinement step: measured at n = 1014, (0.43, 0.31) and
+        # (0.1, 0.15) s: ρ within 4.4e-15 and 4.9e-13 of the dense value, residual certificates 3.7e-10 and
+        # 3.2e-10 (1e-14 with it), 9.2 s and 12.5 s per evaluation against 14 s with it
+        kw.setdefault("expm_refine", False)
         kw.setdefault("tol", 1e-10)
         return MatrixFreeEvaluator(self.A, self.B, self.C, controller=self.controller, dense_below=dense_below,
                                    name=self.name, **kw)
