@@ -23,7 +23,7 @@ export MPLBACKEND=Agg   # no display on CI
 
 # The whole suite includes the container tests (tests/ros/test_graph_containers.py): as root, start a
 # Docker engine if none runs and build the node image now, in the background at the lowest CPU priority,
-# so that the minutes of a cold build overlap the unit tests (which run first); the test then waits for it.
+# so that the minutes of a cold build overlap the tests before it; the test then waits for it.
 engine_started=0
 if (($# == 0)) && [[ $(id -u) -eq 0 ]]; then
   if ! DOCKER_HOST="$(scripts/docker-engine.sh host)" docker version >/dev/null 2>&1; then engine_started=1; fi
@@ -48,7 +48,7 @@ ruff check .
 ruff_rc=$?
 
 echo "[test] == pytest (ROS domain base $MGNCS_ROS_DOMAIN_BASE)"
-python -m pytest "$@"
+python -m pytest --durations=15 "$@"
 rc=$?
 set -e
 case "$rc" in

@@ -69,7 +69,7 @@ def _mgncs(*args: str, timeout: float) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def image(docker_host):
     """The node image of these sources. scripts/test.sh may have started this build in the background
-    (at the lowest CPU priority, while the unit tests ran): then this waits for it."""
+    (at the lowest CPU priority, while the tests before this one ran): then this waits for it."""
     first = _mgncs("image", timeout=1800)
     assert first.returncode == 0, first.stdout + first.stderr
     second = _mgncs("image", timeout=300)
