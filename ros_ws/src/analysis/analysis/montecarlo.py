@@ -219,8 +219,10 @@ def dask_client(workers: int | None = None, scheduler: str | None = None,
             if n < 1:
                 raise ValueError(f"--workers must be >= 1 (got {n})")
             with _sigint_ignored_in_children():
+                # CRITICAL: a worker whose heartbeat races the scheduler's close at Ctrl-C logs that as an ERROR
+                # with a traceback (seen in CI); a failing run reaches the client as its exception anyway
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       dashboard_address=":0", silence_logs=logging.ERROR)
+                                       dashboard_address=":0", silence_logs=logging.CRITICAL)
             client = Client(cluster, set_as_default=False)
         yield client
         ok = True
