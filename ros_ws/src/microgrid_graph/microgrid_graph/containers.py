@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .hosts import PREFIX as HOSTS_PREFIX
-from .hosts import HostPlan, HostsError, observer_address, per_node
+from .hosts import HostPlan, HostsError, _alive, _ip, observer_address, per_node
 
 IMAGE_REPO = "mgncs/node"
 LATEST = f"{IMAGE_REPO}:latest"
@@ -246,20 +246,6 @@ def _wheelhouse(root: Path, cache: Path, log) -> Path:
 
 
 # --- a run in containers --------------------------------------------------------------------------------
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
-
-
 def remove_stale(log=print) -> None:
     """Containers, networks and netns names of launchers that are no longer running."""
     if not engine_answers():
