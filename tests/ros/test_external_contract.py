@@ -82,7 +82,7 @@ def test_the_launcher_refuses_bad_external_names(tmp_path):
 
 
 def test_mac_scheme_as_documented(tmp_path):
-    from rclpy.serialization import serialize_message
+    from rclpy.serialization import deserialize_message, serialize_message
 
     from microgrid_interfaces.msg import Command
 
@@ -106,7 +106,15 @@ def test_mac_scheme_as_documented(tmp_path):
     spec.loader.exec_module(ex)
     a = ex.Auth("mgc", key)
     a.seq = 123
-    assert a.key_id == kid and a.sign("/mgc/command", msg) == data[:-32] + tag
+    # (its own serialisation: CDR alignment padding is not zeroed by the serializer, so two serialisations of
+    # one message may differ in a padding byte; the MAC covers the bytes sent, whichever they are)
+    out = a.sign("/mgc/command", msg)
+    assert a.key_id == kid and out[-32:] == hashlib.blake2s(b"mgncs-auth/2\x00" + b"/mgc/command" + b"\x00" + out[:-32],
+                                                            key=key, digest_size=32).digest()
+    got, ref = deserialize_message(out, Command), deserialize_message(data, Command)
+    for f in ("sample_index", "target", "sampled_time_s", "p_des_pu", "q_des_pu", "delta_f_pu", "delta_v_pu"):
+        assert getattr(got, f) == getattr(ref, f), f
+    assert (got.auth.sender_id, got.auth.key_id, got.auth.seq) == (ref.auth.sender_id, ref.auth.key_id, ref.auth.seq)
     b = ex.Auth("cyber_link", key)
     assert b.verify("/mgc/command", data[:-32] + tag, Command, ["mgc"]) is not None
     assert b.verify("/mgc/command", data[:-32] + tag, Command, ["mgc"]) is None  # the same seq again: a replay
