@@ -4,7 +4,8 @@ stall of the machine hits both). The excess is achieved - configured delay of ea
 ``excess_delay_s``), so an accepted injection that changes the configured delay does not show in it; only a
 disturbance of the graph does.
 
-Asserted per call (at most one call of ten over, none over 50 ms): no command in flight during a call is later than the run without injections lets its own
+Asserted per call (at most one of ten over, none over 50 ms): no command in flight during a call is later
+than the run without injections lets its own
 commands be at that time, plus 1 ms. Printed: both runs' whole-run p99. With the calls through DDS (`mgncs inject
 --domain-id`: a new participant joins and leaves the domain each time) the whole-run p99 went 4.01 -> 26.90 ms and
 4.03 -> 31.04 ms; through the control socket the two p99 were within 1 ms in 8 of 14 paired runs on a shared 2-core
